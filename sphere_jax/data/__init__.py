@@ -1,0 +1,1 @@
+"""Datasets: official layouts, synthetic scenes, samples, augmentation, pipeline."""

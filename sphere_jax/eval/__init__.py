@@ -1,0 +1,1 @@
+"""Evaluation: the standard NOCS protocol, reports and visualisation."""

@@ -1,0 +1,1 @@
+"""Learned layers (Flax NNX, used functionally)."""
