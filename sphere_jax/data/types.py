@@ -44,3 +44,24 @@ class Batch(NamedTuple):
 def stack(samples: list[Sample]) -> Batch:
   """Stacks samples along a new leading axis."""
   return Batch(*(np.stack(field) for field in zip(*samples)))
+
+
+class InstanceRecord(NamedTuple):
+  """One annotated instance in one image, as a format reader yields it, before sampling.
+
+  Readers (`data.formats.*`) produce these; `data.sample.sample_instance` turns one into a
+  `Sample`. Ground truth fields are identity/zero for test instances without annotation.
+  """
+
+  source: str  # file prefix of the image (e.g. '<root>/camera/train/00000/0000'), for messages
+  rgb: np.ndarray  # (H, W, 3) uint8 RGB (already flipped from OpenCV's BGR)
+  depth: np.ndarray  # (H, W) float32 metres, 0 where invalid
+  mask: np.ndarray  # (H, W) bool: this instance's pixels
+  intrinsics: np.ndarray  # (4,) float32 fx, fy, cx, cy
+  bbox: np.ndarray  # (4,) int32 y1, x1, y2, x2 (x2/y2 exclusive), as the NOCS files store boxes
+  category: int  # 0-based class id
+  rotation: np.ndarray  # (3, 3) float32 object -> camera
+  translation: np.ndarray  # (3,) float32 metres
+  size: np.ndarray  # (3,) float32 metric box dimensions (metres)
+  symmetric: bool  # y-axis symmetric category (bottle/bowl/can; HouseCat6D bottle/can/glass)
+  handle_visible: bool  # mug handle visible (True for every other class)

@@ -1,0 +1,16 @@
+"""Ablation: Table ablation_feat_detail, without the radius point feature.
+
+One switch on top of the REAL275 config.
+
+Run:
+  python train.py --config configs/ablations/no_radius.py --config.data.root=data/NOCS
+"""
+
+from configs.real275 import get_config as base_config
+
+
+def get_config():
+  c = base_config()
+  c.model.use_radius = False
+  c.workdir = "workdirs/ablations/no_radius"
+  return c

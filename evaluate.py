@@ -1,0 +1,116 @@
+"""Evaluates SpherePose with the standard NOCS protocol.
+
+# a trained workdir: predict its config's test set, write result pickles, score, report
+python evaluate.py --workdir workdirs/synthetic
+python evaluate.py --config configs/real275.py --checkpoint workdirs/real275
+
+# any folder of standard NOCS result pickles (ours or another method's)
+python evaluate.py --results path/to/results --out metrics.json [--dataset housecat6d]
+"""
+
+import os
+import pickle
+import time
+
+from absl import app, flags
+from ml_collections import config_flags
+
+_CONFIG = config_flags.DEFINE_config_file(
+  "config", None, "Config file; default: the workdir's own config.json.", lock_config=True
+)
+_WORKDIR = flags.DEFINE_string("workdir", None, "A training workdir (checkpoints + config).")
+_CHECKPOINT = flags.DEFINE_string("checkpoint", None, "Alias of --workdir.")
+_STEP = flags.DEFINE_integer("step", None, "Checkpoint step (default: the latest).")
+_RESULTS = flags.DEFINE_string("results", None, "Score this folder of result pickles only.")
+_DATASET = flags.DEFINE_enum("dataset", "nocs", ["nocs", "housecat6d"], "Protocol for --results.")
+_OUT = flags.DEFINE_string(
+  "out", None, "metrics.json path (--results) or report folder (default <workdir>/eval)."
+)
+_MAX_IMAGES = flags.DEFINE_integer("max_images", None, "Evaluate only the first N test images.")
+_OVERLAYS = flags.DEFINE_integer("overlays", 4, "Pose overlay images to draw.")
+
+
+def score_results(results_dir: str, dataset: str, out_dir: str, name: str = "ours"):
+  from sphere_jax.eval import nocs_metrics, report
+
+  metrics = nocs_metrics.evaluate_folder(results_dir, dataset=dataset)
+  # NOCS-protocol folders may be CAMERA25 or REAL275: only HouseCat6D's baseline is certain.
+  baselines = report.PUBLISHED.get("housecat6d") if dataset == "housecat6d" else None
+  return metrics, report.write_report(metrics, out_dir, name=name, baselines=baselines)
+
+
+def evaluate_workdir(workdir: str, config, out_dir: str, step, max_images, overlays):
+  from sphere_jax.data import datasets
+  from sphere_jax.eval import nocs_metrics, report, runner, visualize
+  from sphere_jax.inference import Predictor
+
+  predictor = Predictor.from_checkpoint(workdir, step=step, config=config)
+  config = predictor.config
+  source = datasets.test_source(config)
+  results_dir = os.path.join(out_dir, "results")
+  start = time.perf_counter()
+  stats = runner.write_results(
+    predictor,
+    source,
+    results_dir,
+    max_images=max_images,
+    gt_masks=config.data.test_masks == "gt",
+  )
+  seconds = time.perf_counter() - start
+  print(
+    f"predicted {stats.instances} instances in {stats.images} images "
+    f"({stats.skipped} detections skipped) in {seconds:.1f} s "
+    f"({stats.instances / max(seconds, 1e-9):.1f} instances/s incl. data loading)"
+  )
+  protocol = "housecat6d" if config.data.name == "housecat6d" else "nocs"
+  metrics = nocs_metrics.evaluate_folder(results_dir, dataset=protocol)
+  errors = None
+  if stats.pred_nocs is not None:
+    errors = report.nocs_errors(stats.pred_nocs, stats.gt_nocs)
+  baselines = report.PUBLISHED.get(config.data.name)  # the paper's rows, for real datasets
+  files = report.write_report(
+    metrics,
+    out_dir,
+    name=f"sphere-jax ({config.data.name})",
+    baselines=baselines,
+    nocs_error=errors,
+  )
+  if overlays:
+    shown = [source[i] for i in range(min(overlays, stats.images))]
+    results = []
+    for image in shown:
+      with open(os.path.join(results_dir, image.name), "rb") as f:
+        results.append(pickle.load(f))
+    visualize.write_pose_images(
+      results,
+      [im.rgb for im in shown],
+      [im.intrinsics for im in shown],
+      os.path.join(out_dir, "overlays"),
+      max_images=overlays,
+    )
+  return files
+
+
+def main(argv):
+  if len(argv) > 1:
+    raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  if _RESULTS.value:
+    out = _OUT.value or os.path.join(_RESULTS.value, "metrics.json")
+    out_dir = os.path.dirname(os.path.abspath(out))
+    _, files = score_results(_RESULTS.value, _DATASET.value, out_dir)
+    if os.path.abspath(files.metrics_json) != os.path.abspath(out):
+      os.replace(files.metrics_json, out)
+    print(f"metrics written to {out}")
+    return
+  workdir = _WORKDIR.value or _CHECKPOINT.value
+  if not workdir:
+    raise app.UsageError("pass --workdir (or --checkpoint) DIR, or --results DIR")
+  out_dir = _OUT.value or os.path.join(workdir, "eval")
+  files = evaluate_workdir(
+    workdir, _CONFIG.value, out_dir, _STEP.value, _MAX_IMAGES.value, _OVERLAYS.value
+  )
+  print(f"report written to {os.path.dirname(files.metrics_json)}")
+
+
+if __name__ == "__main__":
+  app.run(main)

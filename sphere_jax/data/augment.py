@@ -1,0 +1,298 @@
+"""Training augmentation of one `Sample` (NumPy; runs in data workers).
+
+What happens where (paper appendix, VI-Net `provider/dataset.py`, predecessors §2, §3.3):
+
+- Here, per sample, in this order (VI-Net's): point jitter N(0, 1 mm) clipped to +-5 mm
+  (`jitter_points`); a pose perturbation of +-20 deg per Euler axis in the object frame, the
+  points rotated with it about the object centre t (`perturb_rotation`); for the t/s network
+  only, a per-axis object-frame scale U(0.8, 1.2) of points and size label (`perturb_scale`);
+  the y-symmetric canonicalisation of the ground-truth rotation of bottle/bowl/can-like
+  categories (`canonicalize_symmetric`); colour jitter (`color_jitter`).
+- NOT here: the rotation branch's normalisation noise p <- (p - t - dt) / |s| * ds,
+  dt ~ U(+-0.02)^3 m, ds ~ U(0.8, 1.2) (`config.augment.translation` / `.scale`), is drawn inside
+  the jitted train step by the training code, with jax.random. The t/s network's re-centring on
+  the augmented centroid and its U(+-0.02) m shift of points and label also belong there.
+- The crop image is not rotated or scaled with the points (neither do the predecessors); only
+  the colour jitter touches it.
+
+Every function takes an explicit `np.random.Generator`; none mutates its input.
+"""
+
+from typing import Any, NamedTuple
+
+import cv2
+import numpy as np
+
+from sphere_jax.data.types import Sample
+
+# torchvision `rgb_to_grayscale` weights (ITU-R 601-2 luma).
+_GRAY_WEIGHTS = np.array([0.2989, 0.587, 0.114], np.float32)
+
+
+def euler_xyz(angles: np.ndarray) -> np.ndarray:
+  """R = Rx(a0) @ Ry(a1) @ Rz(a2) (VI-Net `random_rotate`'s product), angles in radians.
+
+  Args:
+    angles: (3,).
+
+  Returns:
+    (3, 3) float64.
+  """
+  a, b, c = (float(x) for x in angles)
+  rx = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+  ry = np.array([[np.cos(b), 0, np.sin(b)], [0, 1, 0], [-np.sin(b), 0, np.cos(b)]])
+  rz = np.array([[np.cos(c), -np.sin(c), 0], [np.sin(c), np.cos(c), 0], [0, 0, 1]])
+  return rx @ ry @ rz
+
+
+def rotation_y(beta: float) -> np.ndarray:
+  """(3, 3) float64 rotation by beta radians about the y axis."""
+  c, s = np.cos(beta), np.sin(beta)
+  return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def perturb_rotation(sample: Sample, rng: np.random.Generator, max_deg: float = 20.0) -> Sample:
+  """Perturbs the pose in the object frame and rotates the points with it about t.
+
+  VI-Net `random_rotate`: dR = Rx Ry Rz of angles ~ U(+-max_deg) each, R' = R dR, and
+  p' = t + R' R^T (p - t), so every point keeps its object-frame coordinates:
+  R'^T (p' - t) == R^T (p - t).
+  """
+  angles = np.deg2rad(rng.uniform(-max_deg, max_deg, size=3))
+  rot = sample.rotation.astype(np.float64)
+  new_rot = rot @ euler_xyz(angles)
+  t = sample.translation.astype(np.float64)
+  local = (sample.points - t) @ rot  # rows are R^T (p - t)
+  points = local @ new_rot.T + t
+  return sample._replace(points=points.astype(np.float32), rotation=new_rot.astype(np.float32))
+
+
+def perturb_scale(
+  sample: Sample, rng: np.random.Generator, low: float = 0.8, high: float = 1.2
+) -> Sample:
+  """Scales points and size label per object axis by U(low, high) (VI-Net `random_scale`).
+
+  For the translation/size network: p' = t + R diag(k) R^T (p - t), size' = size * k.
+  """
+  k = rng.uniform(low, high, size=3)
+  rot = sample.rotation.astype(np.float64)
+  t = sample.translation.astype(np.float64)
+  points = ((sample.points - t) @ rot * k) @ rot.T + t
+  return sample._replace(
+    points=points.astype(np.float32), size=(sample.size * k).astype(np.float32)
+  )
+
+
+def jitter_points(
+  sample: Sample, rng: np.random.Generator, sigma: float = 0.001, clip: float = 0.005
+) -> Sample:
+  """Adds clip(sigma N(0, 1), +-clip) metres to every coordinate (VI-Net / AG-Pose)."""
+  noise = np.clip(sigma * rng.standard_normal(sample.points.shape), -clip, clip)
+  return sample._replace(points=(sample.points + noise).astype(np.float32))
+
+
+def canonical_symmetric_rotation(rotation: np.ndarray) -> np.ndarray:
+  """The y-symmetric equivalent R R_y(beta*) of R with the largest trace (closest to identity).
+
+  trace(R R_y(b)) = (R00 + R22) cos b + (R20 - R02) sin b + R11, maximal at
+  (cos b*, sin b*) ∝ (R00 + R22, -(R02 - R20)): VI-Net's `s_map`. When both vanish every b
+  ties and R is returned as it is.
+
+  Args:
+    rotation: (3, 3).
+
+  Returns:
+    (3, 3) float32.
+  """
+  r = np.asarray(rotation, np.float64)
+  cos_b, sin_b = r[0, 0] + r[2, 2], r[2, 0] - r[0, 2]
+  norm = np.hypot(cos_b, sin_b)
+  if norm < 1e-12:
+    return r.astype(np.float32)
+  return (r @ rotation_y(np.arctan2(sin_b / norm, cos_b / norm))).astype(np.float32)
+
+
+def canonicalize_symmetric(sample: Sample) -> Sample:
+  """Replaces R by its canonical y-symmetric equivalent for symmetric categories.
+
+  The target O_gt = R^T A is only unique under this choice (DESIGN §2 "target"). Points are
+  unchanged: a rotation about the symmetry axis maps the object onto itself.
+  """
+  if not bool(sample.symmetric):
+    return sample
+  return sample._replace(rotation=canonical_symmetric_rotation(sample.rotation))
+
+
+class ColorJitterParams(NamedTuple):
+  """One draw of torchvision `ColorJitter.get_params`; a None factor leaves that step out."""
+
+  order: tuple[int, ...]  # permutation of 0 brightness, 1 contrast, 2 saturation, 3 hue
+  brightness: float | None
+  contrast: float | None
+  saturation: float | None
+  hue: float | None
+
+
+def sample_color_jitter(
+  rng: np.random.Generator,
+  brightness: float = 0.2,
+  contrast: float = 0.2,
+  saturation: float = 0.2,
+  hue: float = 0.05,
+) -> ColorJitterParams:
+  """Draws factors as torchvision does: U(max(0, 1 - x), 1 + x), hue U(-h, h), random order."""
+  if not 0.0 <= hue <= 0.5:
+    raise ValueError(f"hue jitter must be in [0, 0.5], got {hue}")
+  for name, x in (("brightness", brightness), ("contrast", contrast), ("saturation", saturation)):
+    if x < 0:
+      raise ValueError(f"{name} jitter must be >= 0, got {x}")
+  order = tuple(int(i) for i in rng.permutation(4))
+
+  def factor(x):
+    return None if x == 0 else float(rng.uniform(max(0.0, 1.0 - x), 1.0 + x))
+
+  b, c, s = factor(brightness), factor(contrast), factor(saturation)
+  h = None if hue == 0 else float(rng.uniform(-hue, hue))
+  return ColorJitterParams(order, b, c, s, h)
+
+
+def _gray(x: np.ndarray) -> np.ndarray:
+  return x @ _GRAY_WEIGHTS
+
+
+def _shift_hue(x: np.ndarray, hue: float) -> np.ndarray:
+  flat = np.ascontiguousarray(x.reshape(-1, 1, 3), np.float32)
+  hsv = cv2.cvtColor(flat, cv2.COLOR_RGB2HSV)  # float input: H in [0, 360), S, V in [0, 1]
+  hsv[..., 0] = np.mod(hsv[..., 0] + 360.0 * hue, 360.0)
+  return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB).reshape(x.shape)
+
+
+def apply_color_jitter(
+  image: np.ndarray, colors: np.ndarray, params: ColorJitterParams
+) -> tuple[np.ndarray, np.ndarray]:
+  """Applies one jitter draw to the crop and to the point colours alike.
+
+  Every step is a per-pixel map given global factors, so the points get exactly the map the
+  image gets. The one image-dependent quantity, contrast's grey mean, is taken from the crop
+  (at its stage in the order) and reused for the points.
+
+  Args:
+    image: (S, S, 3) float32 RGB in [0, 1].
+    colors: (N, 3) float32 RGB in [0, 1].
+    params: from `sample_color_jitter`.
+
+  Returns:
+    (image, colors), float32 in [0, 1].
+  """
+  image, colors = image.astype(np.float32), colors.astype(np.float32)
+  for step in params.order:
+    if step == 0 and params.brightness is not None:
+      image = np.clip(image * params.brightness, 0.0, 1.0)
+      colors = np.clip(colors * params.brightness, 0.0, 1.0)
+    elif step == 1 and params.contrast is not None:
+      mean = float(_gray(image).mean())
+      f = params.contrast
+      image = np.clip(f * image + (1.0 - f) * mean, 0.0, 1.0)
+      colors = np.clip(f * colors + (1.0 - f) * mean, 0.0, 1.0)
+    elif step == 2 and params.saturation is not None:
+      f = params.saturation
+      image = np.clip(f * image + (1.0 - f) * _gray(image)[..., None], 0.0, 1.0)
+      colors = np.clip(f * colors + (1.0 - f) * _gray(colors)[..., None], 0.0, 1.0)
+    elif step == 3 and params.hue is not None:
+      image = np.clip(_shift_hue(image, params.hue), 0.0, 1.0)
+      colors = np.clip(_shift_hue(colors, params.hue), 0.0, 1.0)
+  return image, colors
+
+
+def color_jitter(
+  image: np.ndarray,
+  colors: np.ndarray,
+  rng: np.random.Generator,
+  brightness: float = 0.2,
+  contrast: float = 0.2,
+  saturation: float = 0.2,
+  hue: float = 0.05,
+) -> tuple[np.ndarray, np.ndarray]:
+  """torchvision `ColorJitter` semantics, one draw shared by the crop and the point colours.
+
+  Approximations to the reference (PIL images in VI-Net/AG-Pose): we work in float and round the
+  image to uint8 once at the end (PIL rounds after every step), contrast blends towards the float
+  grey mean (PIL: the mean rounded to an integer), and VI-Net jitters the full-resolution crop
+  before resizing where we jitter the resized crop (the grey mean differs only by resampling).
+
+  Args:
+    image: (S, S, 3) uint8 RGB crop.
+    colors: (N, 3) float RGB in [0, 1] of the points.
+    rng: randomness of the draw.
+    brightness, contrast, saturation: factor ranges U(max(0, 1 - x), 1 + x); 0 turns one off.
+    hue: hue shift U(-h, h) of a full turn, h in [0, 0.5]; 0 turns it off.
+
+  Returns:
+    (image (S, S, 3) uint8, colors (N, 3) float32 in [0, 1]).
+  """
+  params = sample_color_jitter(rng, brightness, contrast, saturation, hue)
+  out_image, out_colors = apply_color_jitter(image.astype(np.float32) / 255.0, colors, params)
+  out_image = np.clip(np.rint(out_image * 255.0), 0, 255).astype(np.uint8)
+  return out_image, out_colors
+
+
+class AugmentConfig(NamedTuple):
+  """The augmentation switches `augment_train` reads (picklable, unlike a ConfigDict)."""
+
+  rotation_deg: float = 20.0  # per-Euler-axis pose perturbation; 0 turns it off
+  point_jitter: float = 0.001  # sigma (m); clipped at 5 sigma; 0 turns it off
+  color_jitter: tuple[float, float, float, float] | None = (0.2, 0.2, 0.2, 0.05)
+  object_scale: tuple[float, float] | None = None  # t/s network only: per-axis U(low, high)
+  canonicalize: bool = True  # y-symmetric canonicalisation of R for symmetric categories
+
+  @classmethod
+  def from_config(cls, cfg: Any) -> "AugmentConfig":
+    """From `config.augment` (a ConfigDict); fields it lacks keep their defaults.
+
+    `cfg.translation` and `cfg.scale` are the normalisation noise of the train step and are
+    not read here (see the module docstring).
+    """
+    if isinstance(cfg, AugmentConfig):
+      return cfg
+    default = cls()
+    kw = {f: getattr(cfg, f, getattr(default, f)) for f in cls._fields}
+    if kw["color_jitter"] is not None:
+      kw["color_jitter"] = tuple(float(x) for x in kw["color_jitter"])
+      if len(kw["color_jitter"]) != 4:
+        raise ValueError(
+          f"augment.color_jitter must be (brightness, contrast, saturation, hue), "
+          f"got {kw['color_jitter']}"
+        )
+    if kw["object_scale"] is not None:
+      kw["object_scale"] = tuple(float(x) for x in kw["object_scale"])
+    return cls(**kw)
+
+
+def augment_train(
+  sample: Sample, rng: np.random.Generator, cfg: AugmentConfig | Any = None
+) -> Sample:
+  """All per-sample training augmentation, in VI-Net's order (see the module docstring).
+
+  Args:
+    sample: from `sample_instance`.
+    rng: the only randomness.
+    cfg: an `AugmentConfig`, or `config.augment` (converted with `AugmentConfig.from_config`);
+      None: the defaults (the paper's).
+
+  Returns:
+    The augmented sample.
+  """
+  cfg = AugmentConfig() if cfg is None else AugmentConfig.from_config(cfg)
+  if cfg.point_jitter > 0:
+    sample = jitter_points(sample, rng, sigma=cfg.point_jitter, clip=5.0 * cfg.point_jitter)
+  if cfg.rotation_deg > 0:
+    sample = perturb_rotation(sample, rng, max_deg=cfg.rotation_deg)
+  if cfg.object_scale is not None:
+    sample = perturb_scale(sample, rng, *cfg.object_scale)
+  if cfg.canonicalize:
+    sample = canonicalize_symmetric(sample)
+  if cfg.color_jitter is not None and any(cfg.color_jitter):
+    image, rgb = color_jitter(sample.image, sample.rgb, rng, *cfg.color_jitter)
+    sample = sample._replace(image=image, rgb=rgb)
+  return sample
+

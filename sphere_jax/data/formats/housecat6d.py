@@ -1,0 +1,235 @@
+"""Readers of HouseCat6D scene folders (predecessors.md §4.2; AG-Pose's loaders).
+
+Each scene folder holds rgb/NNNNNN.png (1096x852), depth/NNNNNN.png (uint16 mm),
+instance/NNNNNN.png (instance id in channel 2), labels/NNNNNN_label.pkl, a per-scene
+intrinsics.txt (3x3) and meta.txt. Training scenes are `scene*`, test scenes
+`test_scene*`. Labels carry `gt_scales`, the absolute metric box dims; there is no separate
+NOCS scale. At test time AG-Pose uses the GT masks and classes as detections with score 1,
+and so does `HouseCat6DTestSource`. The same `InstanceRecord` / `TestImage` types as the
+NOCS readers.
+"""
+
+import glob
+import logging
+import os
+import pickle
+
+import numpy as np
+
+from sphere_jax import config
+from sphere_jax.data.formats import images
+from sphere_jax.data.formats.nocs import NocsLabel, TestImage, valid_detections
+from sphere_jax.data.types import InstanceRecord
+
+CATEGORIES = config.HOUSECAT6D_CATEGORIES  # 0-based; files store class_id = index + 1
+SYMMETRIC_IDS = frozenset(CATEGORIES.index(name) for name in config.HOUSECAT6D_SYMMETRIC)
+IMAGE_SIZE = (852, 1096)  # (H, W) of the official images; the readers accept any one size
+_KEYS = ("instance_ids", "class_ids", "bboxes", "rotations", "translations", "gt_scales")
+
+
+def read_intrinsics(path: str) -> np.ndarray:
+  """(4,) float32 (fx, fy, cx, cy) from a scene's 3x3 intrinsics.txt."""
+  if not os.path.isfile(path):
+    raise FileNotFoundError(f"missing file: {path}")
+  try:
+    k = np.loadtxt(path).reshape(3, 3)
+  except ValueError as e:
+    raise ValueError(f"intrinsics {path} is not a 3x3 matrix: {e}") from e
+  return np.array([k[0, 0], k[1, 1], k[0, 2], k[1, 2]], np.float32)
+
+
+def read_label(path: str) -> NocsLabel:
+  """Reads a HouseCat6D `_label.pkl` as a `NocsLabel`: scale = ||gt_scales||, size = dims/scale.
+
+  So scale * size is the metric box and [scale R | t] is the gt_RTs AG-Pose evaluates.
+  """
+  try:
+    with open(path, "rb") as f:
+      raw = pickle.load(f)
+  except (OSError, pickle.UnpicklingError, EOFError) as e:
+    raise ValueError(f"cannot read label file {path}: {e}") from e
+  missing = [key for key in _KEYS if key not in raw]
+  if missing:
+    raise ValueError(f"label file {path} lacks keys {missing}")
+  n = len(raw["instance_ids"])
+  dims = np.asarray(raw["gt_scales"], np.float32).reshape(n, 3)
+  scales = np.linalg.norm(dims, axis=1)
+  if np.any(scales <= 0):
+    raise ValueError(f"label file {path} has an instance with zero gt_scales")
+  class_ids = np.asarray(raw["class_ids"], np.int32).reshape(n)
+  if np.any((class_ids < 1) | (class_ids > len(CATEGORIES))):
+    raise ValueError(f"class id outside 1..{len(CATEGORIES)} in {path}")
+  return NocsLabel(
+    class_ids=class_ids,
+    bboxes=np.asarray(raw["bboxes"], np.int32).reshape(n, 4),
+    scales=scales,
+    sizes=dims / scales[:, None],
+    rotations=np.asarray(raw["rotations"], np.float32).reshape(n, 3, 3),
+    translations=np.asarray(raw["translations"], np.float32).reshape(n, 3),
+    instance_ids=np.asarray(raw["instance_ids"], np.int32).reshape(n),
+    model_list=[""] * n,
+    handle_visibility=np.ones(n, bool),
+  )
+
+
+def _scene_images(root: str, pattern: str) -> list[tuple[str, str]]:
+  """Sorted (scene dir, image id) pairs of the scenes matching `pattern` under root."""
+  scenes = sorted(d for d in glob.glob(os.path.join(root, pattern)) if os.path.isdir(d))
+  pairs = []
+  for scene in scenes:
+    for path in sorted(glob.glob(os.path.join(scene, "rgb", "*.png"))):
+      pairs.append((scene, os.path.splitext(os.path.basename(path))[0]))
+  if not pairs:
+    raise FileNotFoundError(f"no {pattern}/rgb/*.png images under {root}")
+  return pairs
+
+
+def _paths(scene: str, image: str) -> tuple[str, str, str, str]:
+  return (
+    os.path.join(scene, "rgb", image + ".png"),
+    os.path.join(scene, "depth", image + ".png"),
+    os.path.join(scene, "instance", image + ".png"),
+    os.path.join(scene, "labels", image + "_label.pkl"),
+  )
+
+
+class HouseCat6DTrainSource:
+  """Annotated instances of the HouseCat6D training scenes, one `InstanceRecord` each.
+
+  Args:
+    root: folder holding the scene folders.
+    scenes: glob of the scene folder names ('scene*': training scenes, sorted).
+    fill_holes: `images.fill_missing` on the depth (AG-Pose always fills HouseCat6D depth).
+    min_valid_pixels: an instance needs this many mask pixels with depth, else
+      `__getitem__` returns None and logs the file in `skips`.
+  """
+
+  def __init__(
+    self, root: str, scenes: str = "scene*", fill_holes: bool = True, min_valid_pixels: int = 1
+  ):
+    self.root = os.path.abspath(root)
+    self.fill_holes = fill_holes
+    self.min_valid_pixels = min_valid_pixels
+    self.skips = images.SkipLog()
+    self.images: list[tuple[str, str]] = []
+    scene_intrinsics: dict[str, np.ndarray] = {}
+    rows = []
+    for scene, image in _scene_images(self.root, scenes):
+      color_path, _, _, label_path = _paths(scene, image)
+      if not os.path.isfile(label_path):
+        self.skips.add("no label file", label_path)
+        continue
+      label = read_label(label_path)
+      if len(label.instance_ids) == 0:
+        self.skips.add("label without instances", label_path)
+        continue
+      if scene not in scene_intrinsics:
+        scene_intrinsics[scene] = read_intrinsics(os.path.join(scene, "intrinsics.txt"))
+      rows.append((len(self.images), label))
+      self.images.append((scene, image))
+    if self.skips:
+      logging.warning("HouseCat6DTrainSource(%s): skipped\n%s", root, self.skips.summary())
+    if not rows:
+      raise ValueError(f"no annotated instances in {root}/{scenes}")
+    self._intrinsics = np.stack([scene_intrinsics[scene] for scene, _ in self.images])
+    self._image = np.concatenate([np.full(len(lb.instance_ids), i, np.int32) for i, lb in rows])
+    self._instance_id = np.concatenate([lb.instance_ids for _, lb in rows])
+    self._category = np.concatenate([lb.class_ids - 1 for _, lb in rows])
+    self._bbox = np.concatenate([lb.bboxes for _, lb in rows])
+    self._rotation = np.concatenate([lb.rotations for _, lb in rows])
+    self._translation = np.concatenate([lb.translations for _, lb in rows])
+    self._size = np.concatenate([lb.scales[:, None] * lb.sizes for _, lb in rows])
+
+  def __len__(self) -> int:
+    return len(self._image)
+
+  def __getitem__(self, index: int) -> InstanceRecord | None:
+    index = int(index)
+    if not 0 <= index < len(self):
+      raise IndexError(f"instance index {index} out of range [0, {len(self)})")
+    image_index = self._image[index]
+    color_path, depth_path, mask_path, _ = _paths(*self.images[image_index])
+    frame = images.load_frame(color_path, depth_path, mask_path, self.fill_holes)
+    mask = images.instance_mask(
+      frame, int(self._instance_id[index]), mask_path, self.skips, self.min_valid_pixels
+    )
+    if mask is None:
+      return None
+    category = int(self._category[index])
+    return InstanceRecord(
+      source=color_path,
+      rgb=frame.rgb,
+      depth=frame.depth,
+      mask=mask,
+      intrinsics=self._intrinsics[image_index].copy(),
+      bbox=self._bbox[index].copy(),
+      category=category,
+      rotation=self._rotation[index].copy(),
+      translation=self._translation[index].copy(),
+      size=self._size[index].copy(),
+      symmetric=category in SYMMETRIC_IDS,
+      handle_visible=True,  # HouseCat6D has no handle flag (cup is simply asymmetric)
+    )
+
+
+class HouseCat6DTestSource:
+  """HouseCat6D test images, one `TestImage` each, GT masks and classes as detections.
+
+  Images without a label file are skipped (counted in `skips`) at construction. The
+  result name of each image is '<scene>/<NNNNNN>.pkl', AG-Pose's per-scene layout.
+
+  Args:
+    root: folder holding the scene folders.
+    scenes: glob of the test scene folder names.
+    fill_holes: `images.fill_missing` on the depth (AG-Pose fills test depth too).
+  """
+
+  def __init__(self, root: str, scenes: str = "test_scene*", fill_holes: bool = True):
+    self.root = os.path.abspath(root)
+    self.fill_holes = fill_holes
+    self.skips = images.SkipLog()
+    self.images = []
+    for scene, image in _scene_images(self.root, scenes):
+      label_path = _paths(scene, image)[3]
+      if os.path.isfile(label_path):
+        self.images.append((scene, image))
+      else:
+        self.skips.add("no label file", label_path)
+    if not self.images:
+      raise ValueError(f"no labelled test images in {root}/{scenes}")
+
+  def __len__(self) -> int:
+    return len(self.images)
+
+  def __getitem__(self, index: int) -> TestImage:
+    scene, image = self.images[int(index)]
+    color_path, depth_path, mask_path, label_path = _paths(scene, image)
+    label = read_label(label_path)
+    frame = images.load_frame(color_path, depth_path, mask_path, self.fill_holes)
+    masks = frame.instance_ids[None] == label.instance_ids[:, None, None]
+    class_ids = label.class_ids - 1
+    valid = valid_detections(masks, class_ids, frame.depth, len(CATEGORIES))
+    for j in np.flatnonzero(~valid):
+      self.skips.add("detection without enough depth pixels", f"{mask_path} (instance {j})")
+    n = len(class_ids)
+    rts = np.tile(np.eye(4, dtype=np.float32), (n, 1, 1))
+    rts[:, :3, :3] = label.scales[:, None, None] * label.rotations
+    rts[:, :3, 3] = label.translations
+    return TestImage(
+      name=f"{os.path.basename(scene)}/{image}.pkl",
+      prefix=color_path,
+      rgb=frame.rgb,
+      depth=frame.depth,
+      intrinsics=read_intrinsics(os.path.join(scene, "intrinsics.txt")),
+      class_ids=class_ids,
+      masks=masks,
+      bboxes=label.bboxes,
+      scores=np.ones(n, np.float32),
+      valid=valid,
+      symmetric=np.isin(class_ids, list(SYMMETRIC_IDS)),
+      gt_class_ids=label.class_ids,
+      gt_bboxes=label.bboxes,
+      gt_RTs=rts,
+      gt_scales=label.sizes.astype(np.float32),
+      gt_handle_visibility=np.ones(n, np.int32),
+    )

@@ -1,0 +1,445 @@
+"""Readers of the NOCS datasets (CAMERA25 / REAL275) in their official on-disk layout.
+
+Layout, keys and encodings: DESIGN.md §5 and predecessors.md §4.1. `NocsTrainSource`
+yields one `InstanceRecord` per annotated instance of the `*_label.pkl` files (written by
+`python -m sphere_jax.data.prepare`); `NocsTestSource` yields one `TestImage` per
+segmentation-results pickle, with the detections to estimate and the ground truth block the
+result pickles carry. Both are random access and picklable, for grain `MapDataset` workers:
+they hold paths and small index arrays and open image files only in `__getitem__`.
+"""
+
+import glob
+import logging
+import os
+import pickle
+from typing import NamedTuple
+
+import numpy as np
+
+from sphere_jax import config
+from sphere_jax.data.formats import images
+from sphere_jax.data.types import InstanceRecord
+
+# (fx, fy, cx, cy) of the two NOCS cameras.
+CAMERA_INTRINSICS = np.array([577.5, 577.5, 319.5, 239.5], np.float32)
+REAL_INTRINSICS = np.array([591.0125, 590.16775, 322.525, 244.11084], np.float32)
+CATEGORIES = config.NOCS_CATEGORIES  # 0-based here; the files store class_id = index + 1
+SYMMETRIC_IDS = frozenset(CATEGORIES.index(name) for name in config.NOCS_SYMMETRIC)
+# CAMERA train mug whose model is broken; every predecessor drops it.
+BAD_MODEL_ID = "b9be7cfe653740eb7633a2dd89cec754"
+# A detection (test time) needs more than this many mask pixels with depth (VI-Net/AG-Pose).
+MIN_TEST_PIXELS = 16
+# GT instances of a results pickle match `_mask.png` instances of the same class whose box
+# differs by at most this many pixels in total (SPD's `annotate_test_data` rule).
+BBOX_MATCH_TOLERANCE = 5
+_LABEL_KEYS = ("class_ids", "bboxes", "scales", "sizes", "rotations", "translations")
+
+
+def intrinsics_for(source: str) -> np.ndarray:
+  """(4,) float32 (fx, fy, cx, cy) of 'camera' or 'real'."""
+  if source not in ("camera", "real"):
+    raise ValueError(f"source must be 'camera' or 'real', got {source!r}")
+  return (CAMERA_INTRINSICS if source == "camera" else REAL_INTRINSICS).copy()
+
+
+class NocsLabel(NamedTuple):
+  """The contents of one `*_label.pkl` (n instances), the keys DPDN's preprocessing writes."""
+
+  class_ids: np.ndarray  # (n,) int32, 1-based
+  bboxes: np.ndarray  # (n, 4) int32 (y1, x1, y2, x2), x2/y2 exclusive
+  scales: np.ndarray  # (n,) float32: NOCS -> metric scale
+  sizes: np.ndarray  # (n, 3) float32: NOCS-normalised box dims; metric size = scale * size
+  rotations: np.ndarray  # (n, 3, 3) float32, object -> camera
+  translations: np.ndarray  # (n, 3) float32 metres
+  instance_ids: np.ndarray  # (n,) int32: ids in `_mask.png`
+  model_list: list[str]
+  handle_visibility: np.ndarray  # (n,) bool; all True when the file has no such key
+
+
+def read_label(path: str) -> NocsLabel:
+  """Reads and checks a `*_label.pkl`; errors name the file."""
+  try:
+    with open(path, "rb") as f:
+      raw = pickle.load(f)
+  except (OSError, pickle.UnpicklingError, EOFError) as e:
+    raise ValueError(f"cannot read label file {path}: {e}") from e
+  missing = [k for k in (*_LABEL_KEYS, "instance_ids") if k not in raw]
+  if missing:
+    raise ValueError(f"label file {path} lacks keys {missing}")
+  n = len(raw["instance_ids"])
+  return NocsLabel(
+    class_ids=np.asarray(raw["class_ids"], np.int32).reshape(n),
+    bboxes=np.asarray(raw["bboxes"], np.int32).reshape(n, 4),
+    scales=np.asarray(raw["scales"], np.float32).reshape(n),
+    sizes=np.asarray(raw["sizes"], np.float32).reshape(n, 3),
+    rotations=np.asarray(raw["rotations"], np.float32).reshape(n, 3, 3),
+    translations=np.asarray(raw["translations"], np.float32).reshape(n, 3),
+    instance_ids=np.asarray(raw["instance_ids"], np.int32).reshape(n),
+    model_list=list(raw.get("model_list", [""] * n)),
+    handle_visibility=np.asarray(raw.get("handle_visibility", np.ones(n)), bool).reshape(n),
+  )
+
+
+def write_label(path: str, label: NocsLabel) -> None:
+  """Writes a `*_label.pkl` with the keys and dtypes of DPDN's preprocessing."""
+  raw = {
+    "class_ids": [int(c) for c in label.class_ids],
+    "bboxes": np.asarray(label.bboxes, np.int32),
+    "scales": np.asarray(label.scales, np.float32),
+    "sizes": np.asarray(label.sizes, np.float32),
+    "rotations": np.asarray(label.rotations, np.float32),
+    "translations": np.asarray(label.translations, np.float32),
+    "instance_ids": [int(i) for i in label.instance_ids],
+    "model_list": list(label.model_list),
+  }
+  with open(path, "wb") as f:
+    pickle.dump(raw, f)
+
+
+def read_list(path: str) -> list[str]:
+  """Lines of an image list file (e.g. 'train/00000/0000')."""
+  if not os.path.isfile(path):
+    raise FileNotFoundError(
+      f"missing list file {path}; run `python -m sphere_jax.data.prepare nocs --root ROOT`"
+    )
+  with open(path) as f:
+    return [line.strip() for line in f if line.strip()]
+
+
+class NocsTrainSource:
+  """Annotated instances of CAMERA or REAL images, one `InstanceRecord` per instance.
+
+  The constructor reads the list file and every listed `*_label.pkl` (never an image), so
+  indexing costs one small pickle per image. `__getitem__` returns None, and logs the file
+  in `skips`, for an instance whose mask is empty or has no valid depth; grain's
+  `MapDataset.filter(lambda r: r is not None)` drops those.
+
+  Args:
+    root: dataset root holding camera/, real/, camera_full_depths/, obj_models/...
+    source: 'camera' or 'real'.
+    list_file: image list, absolute or relative to root/<source>; default 'train_list.txt'
+      (the valid images `prepare` wrote).
+    use_composed_depth: CAMERA only: read camera_full_depths/<split>/..._composed.png (object
+      depth composed onto a real background) when that folder exists for every listed
+      split; `depth_source` says which depth is used. A listed composed file that is then
+      missing is an error, never a silent fall back (predecessors.md §6.5).
+    fill_holes: run `images.fill_missing` on every depth image (REAL275 in the predecessors).
+    min_valid_pixels: an instance needs this many mask pixels with depth.
+  """
+
+  def __init__(
+    self,
+    root: str,
+    source: str = "camera",
+    list_file: str | None = None,
+    use_composed_depth: bool = True,
+    fill_holes: bool = False,
+    min_valid_pixels: int = 1,
+  ):
+    self.root = os.path.abspath(root)
+    self.source = source
+    self.intrinsics = intrinsics_for(source)
+    self.fill_holes = fill_holes
+    self.min_valid_pixels = min_valid_pixels
+    self.skips = images.SkipLog()
+    list_path = os.path.join(self.root, source, list_file or "train_list.txt")
+    entries = read_list(list_path)
+    splits = sorted({entry.split("/")[0] for entry in entries})
+    composed_dirs = [os.path.join(self.root, "camera_full_depths", s) for s in splits]
+    self.depth_source = (
+      "composed"
+      if source == "camera" and use_composed_depth and all(map(os.path.isdir, composed_dirs))
+      else "raw"
+    )
+    self.entries: list[str] = []
+    rows = []
+    for entry in entries:
+      prefix = os.path.join(self.root, source, entry)
+      label_path = prefix + "_label.pkl"
+      if not os.path.isfile(label_path):
+        self.skips.add("no label file", label_path)
+        continue
+      if not os.path.isfile(prefix + "_color.png"):
+        raise FileNotFoundError(f"label {label_path} has no image {prefix}_color.png")
+      label = read_label(label_path)
+      if len(label.instance_ids) == 0:
+        self.skips.add("label without instances", label_path)
+        continue
+      rows.append((len(self.entries), label))
+      self.entries.append(entry)
+    if self.skips:
+      logging.warning("NocsTrainSource(%s): skipped\n%s", list_path, self.skips.summary())
+    if not rows:
+      raise ValueError(f"no annotated instances in the images of {list_path}")
+    # One row per instance; flat arrays keep the source small when pickled to workers.
+    self._image = np.concatenate([np.full(len(lb.instance_ids), i, np.int32) for i, lb in rows])
+    self._instance_id = np.concatenate([lb.instance_ids for _, lb in rows])
+    self._category = np.concatenate([lb.class_ids - 1 for _, lb in rows])
+    self._bbox = np.concatenate([lb.bboxes for _, lb in rows])
+    self._rotation = np.concatenate([lb.rotations for _, lb in rows])
+    self._translation = np.concatenate([lb.translations for _, lb in rows])
+    self._size = np.concatenate([lb.scales[:, None] * lb.sizes for _, lb in rows])
+    self._handle = np.concatenate([lb.handle_visibility for _, lb in rows])
+    bad = np.flatnonzero((self._category < 0) | (self._category >= len(CATEGORIES)))
+    if bad.size:
+      entry = self.entries[self._image[bad[0]]]
+      raise ValueError(f"class id outside 1..{len(CATEGORIES)} in {entry}_label.pkl")
+
+  def __len__(self) -> int:
+    return len(self._image)
+
+  def prefix(self, index: int) -> str:
+    """File prefix (without '_color.png') of instance `index`'s image."""
+    return os.path.join(self.root, self.source, self.entries[self._image[index]])
+
+  def depth_path(self, index: int) -> str:
+    entry = self.entries[self._image[index]]
+    if self.depth_source == "composed":
+      return os.path.join(self.root, "camera_full_depths", entry + "_composed.png")
+    return os.path.join(self.root, self.source, entry + "_depth.png")
+
+  def __getitem__(self, index: int) -> InstanceRecord | None:
+    index = int(index)
+    if not 0 <= index < len(self):
+      raise IndexError(f"instance index {index} out of range [0, {len(self)})")
+    prefix = self.prefix(index)
+    frame = images.load_frame(
+      prefix + "_color.png", self.depth_path(index), prefix + "_mask.png", self.fill_holes
+    )
+    mask = images.instance_mask(
+      frame,
+      int(self._instance_id[index]),
+      prefix + "_mask.png",
+      self.skips,
+      self.min_valid_pixels,
+    )
+    if mask is None:
+      return None
+    category = int(self._category[index])
+    return InstanceRecord(
+      source=prefix,
+      rgb=frame.rgb,
+      depth=frame.depth,
+      mask=mask,
+      intrinsics=self.intrinsics.copy(),
+      bbox=self._bbox[index].copy(),
+      category=category,
+      rotation=self._rotation[index].copy(),
+      translation=self._translation[index].copy(),
+      size=self._size[index].copy(),
+      symmetric=category in SYMMETRIC_IDS,
+      handle_visible=bool(self._handle[index]),
+    )
+
+
+class TestImage(NamedTuple):
+  """One test image: K detections to estimate, and M ground truth instances copied through."""
+
+  __test__ = False  # not a pytest test class
+
+  name: str  # result file name (the segmentation-results pickle's, or scene/NNNNNN.pkl)
+  prefix: str  # NOCS image file prefix (HouseCat6D: the rgb/ path), for messages and results
+  rgb: np.ndarray  # (H, W, 3) uint8 RGB
+  depth: np.ndarray  # (H, W) float32 metres, 0 where invalid
+  intrinsics: np.ndarray  # (4,) float32 fx, fy, cx, cy
+  class_ids: np.ndarray  # (K,) int32, 0-based
+  masks: np.ndarray  # (K, H, W) bool
+  bboxes: np.ndarray  # (K, 4) int32 y1, x1, y2, x2
+  scores: np.ndarray  # (K,) float32
+  valid: np.ndarray  # (K,) bool: > MIN_TEST_PIXELS mask pixels with depth, known class
+  symmetric: np.ndarray  # (K,) bool
+  gt_class_ids: np.ndarray  # (M,) int32, 1-based as in the result pickles
+  gt_bboxes: np.ndarray  # (M, 4) int32
+  gt_RTs: np.ndarray  # (M, 4, 4) float32: [s R | t]
+  gt_scales: np.ndarray  # (M, 3) float32 NOCS-normalised dims
+  gt_handle_visibility: np.ndarray  # (M,) int32
+
+
+def detection_record(image: TestImage, j: int) -> InstanceRecord:
+  """Detection `j` of a test image as an `InstanceRecord` (identity pose, zero size).
+
+  Raises ValueError naming the image when the detection is not `valid`.
+  """
+  if not image.valid[j]:
+    raise ValueError(f"detection {j} of {image.prefix} is not valid (too few depth pixels)")
+  return InstanceRecord(
+    source=image.prefix,
+    rgb=image.rgb,
+    depth=image.depth,
+    mask=image.masks[j],
+    intrinsics=image.intrinsics,
+    bbox=image.bboxes[j],
+    category=int(image.class_ids[j]),
+    rotation=np.eye(3, dtype=np.float32),
+    translation=np.zeros(3, np.float32),
+    size=np.zeros(3, np.float32),
+    symmetric=bool(image.symmetric[j]),
+    handle_visible=True,
+  )
+
+
+def valid_detections(
+  masks: np.ndarray, class_ids: np.ndarray, depth: np.ndarray, num_classes: int
+) -> np.ndarray:
+  """(K,) bool: more than MIN_TEST_PIXELS mask pixels with depth, class in range."""
+  pixels = np.count_nonzero(masks & (depth > 0)[None], axis=(1, 2))
+  return (pixels > MIN_TEST_PIXELS) & (class_ids >= 0) & (class_ids < num_classes)
+
+
+def match_gt_instances(
+  meta: list[images.MetaLine],
+  instance_ids: np.ndarray,
+  gt_class_ids: np.ndarray,
+  gt_bboxes: np.ndarray,
+) -> list[np.ndarray | None]:
+  """Masks (H, W) bool of the `_mask.png` instance matching each GT entry, None if none.
+
+  Matching as SPD's `annotate_test_data`: same class, box within BBOX_MATCH_TOLERANCE.
+  """
+  candidates = []
+  present = set(np.unique(instance_ids).tolist())
+  for line in meta:
+    if line.class_id > 0 and line.instance_id in present:
+      mask = instance_ids == line.instance_id
+      candidates.append((line.class_id, images.bbox_of_mask(mask), mask))
+  used: set[int] = set()
+  matches = []
+  for cls, box in zip(gt_class_ids, gt_bboxes):
+    found = None
+    for i, (cand_cls, cand_box, mask) in enumerate(candidates):
+      close = np.abs(cand_box.astype(np.int64) - box).sum() <= BBOX_MATCH_TOLERANCE
+      if i not in used and cand_cls == cls and close:
+        used.add(i)
+        found = mask
+        break
+    matches.append(found)
+  return matches
+
+
+class NocsTestSource:
+  """CAMERA25 / REAL275 test images, one `TestImage` per segmentation-results pickle.
+
+  Args:
+    root: dataset root (the image paths in the pickles, minus their 'data/' prefix, are
+      resolved under it).
+    dataset: 'CAMERA25' (camera intrinsics) or 'REAL275' (real intrinsics).
+    masks: 'mrcnn': the pickles' Mask R-CNN detections (pred_* keys; 'pred_mask' as DPDN's
+      unsupervised files accepted); 'gt': the ground truth instances, masks from `_mask.png`
+      matched to gt_class_ids/gt_bboxes, scores 1; detection j is GT instance j, and one
+      without a matching mask gets an empty mask (not `valid`, a counted skip).
+    results_dir: folder of results_*.pkl, absolute or relative to root/segmentation_results
+      (e.g. DPDN's 'test_trainedwithMask'); default root/segmentation_results/<dataset>.
+    fill_holes: run `images.fill_missing` on the depth.
+  """
+
+  def __init__(
+    self,
+    root: str,
+    dataset: str = "REAL275",
+    masks: str = "gt",
+    results_dir: str | None = None,
+    fill_holes: bool = False,
+  ):
+    if dataset not in ("CAMERA25", "REAL275"):
+      raise ValueError(f"dataset must be 'CAMERA25' or 'REAL275', got {dataset!r}")
+    if masks not in ("gt", "mrcnn"):
+      raise ValueError(f"masks must be 'gt' or 'mrcnn', got {masks!r}")
+    self.root = os.path.abspath(root)
+    self.masks = masks
+    self.fill_holes = fill_holes
+    self.intrinsics = intrinsics_for("camera" if dataset == "CAMERA25" else "real")
+    self.results_dir = os.path.join(self.root, "segmentation_results", results_dir or dataset)
+    self.files = sorted(glob.glob(os.path.join(self.results_dir, "results_*.pkl")))
+    if not self.files:
+      raise FileNotFoundError(f"no results_*.pkl in {self.results_dir}")
+    self.skips = images.SkipLog()
+
+  def __len__(self) -> int:
+    return len(self.files)
+
+  def _read_results(self, path: str) -> dict:
+    try:
+      with open(path, "rb") as f:
+        data = pickle.load(f)
+    except (OSError, pickle.UnpicklingError, EOFError) as e:
+      raise ValueError(f"cannot read results file {path}: {e}") from e
+    needed = ["image_path", "gt_class_ids", "gt_bboxes", "gt_RTs", "gt_scales"]
+    if self.masks == "mrcnn":
+      needed += ["pred_class_ids", "pred_bboxes", "pred_scores"]
+    missing = [k for k in needed if k not in data]
+    if missing:
+      raise ValueError(f"results file {path} lacks keys {missing}")
+    return data
+
+  def __getitem__(self, index: int) -> TestImage:
+    path = self.files[int(index)]
+    data = self._read_results(path)
+    image_path = data["image_path"]
+    image_path = image_path[5:] if image_path.startswith("data/") else image_path
+    prefix = os.path.join(self.root, image_path)
+    mask_path = prefix + "_mask.png" if self.masks == "gt" else None  # mrcnn: not needed
+    frame = images.load_frame(
+      prefix + "_color.png", prefix + "_depth.png", mask_path, self.fill_holes
+    )
+    height, width = frame.depth.shape
+    gt_class_ids = np.asarray(data["gt_class_ids"], np.int32).reshape(-1)
+    m = len(gt_class_ids)
+    gt_bboxes = np.asarray(data["gt_bboxes"], np.int32).reshape(m, 4)
+    if self.masks == "gt":
+      matched = match_gt_instances(
+        images.read_meta(prefix + "_meta.txt"), frame.instance_ids, gt_class_ids, gt_bboxes
+      )
+      # Detection j stays GT instance j: an unmatched one gets an empty (invalid) mask.
+      det_masks = np.zeros((m, height, width), bool)
+      unmatched = np.array([mask is None for mask in matched], bool)
+      for j, mask in enumerate(matched):
+        if mask is None:
+          self.skips.add("GT instance without a matching mask", f"{prefix}_mask.png (gt {j})")
+        else:
+          det_masks[j] = mask
+      class_ids = gt_class_ids - 1
+      bboxes = gt_bboxes
+      scores = np.ones(m, np.float32)
+    else:
+      class_ids = np.asarray(data["pred_class_ids"], np.int32).reshape(-1) - 1
+      k = len(class_ids)
+      unmatched = np.zeros(k, bool)
+      raw_masks = data.get("pred_masks", data.get("pred_mask"))
+      if raw_masks is None:
+        raise ValueError(f"results file {path} has neither pred_masks nor pred_mask")
+      raw_masks = np.asarray(raw_masks, bool)
+      if raw_masks.ndim == 2 and k == 1:
+        raw_masks = raw_masks[:, :, None]
+      if raw_masks.size == 0 and k == 0:
+        raw_masks = np.zeros((height, width, 0), bool)
+      if raw_masks.shape != (height, width, k):
+        raise ValueError(
+          f"pred masks of {path} are {raw_masks.shape}; expected (H, W, K) = "
+          f"{(height, width, k)} for image {prefix}_color.png"
+        )
+      det_masks = np.moveaxis(raw_masks, -1, 0)
+      bboxes = np.asarray(data["pred_bboxes"], np.int32).reshape(k, 4)
+      scores = np.asarray(data["pred_scores"], np.float32).reshape(k)
+    valid = valid_detections(det_masks, class_ids, frame.depth, len(CATEGORIES))
+    for j in np.flatnonzero(~valid & ~unmatched):
+      self.skips.add("detection without enough depth pixels", f"{path} (detection {j})")
+    return TestImage(
+      name=os.path.basename(path),
+      prefix=prefix,
+      rgb=frame.rgb,
+      depth=frame.depth,
+      intrinsics=self.intrinsics.copy(),
+      class_ids=class_ids.astype(np.int32),
+      masks=det_masks,
+      bboxes=bboxes,
+      scores=scores,
+      valid=valid,
+      symmetric=np.isin(class_ids, list(SYMMETRIC_IDS)),
+      gt_class_ids=gt_class_ids,
+      gt_bboxes=gt_bboxes,
+      gt_RTs=np.asarray(data["gt_RTs"], np.float32).reshape(m, 4, 4),
+      gt_scales=np.asarray(data["gt_scales"], np.float32).reshape(m, 3),
+      gt_handle_visibility=np.asarray(
+        data.get("gt_handle_visibility", np.ones(m)), np.int32
+      ).reshape(m),
+    )

@@ -1,0 +1,297 @@
+"""grain input pipelines: training (shuffle, mix, sample, augment, batch, shard) and evaluation.
+
+A source is anything with `__len__` and `__getitem__(i) -> InstanceRecord` that pickles (grain
+workers are spawned processes): a format reader such as `formats.nocs.NocsTrainSource`, or a
+plain list of records.
+
+Training, per process (DESIGN.md §5, jax-notes §8):
+
+    per source k: range(len)[shard_index::shard_count] -> shuffle -> repeat   (indices only)
+    MapDataset.mix(weights)   deterministic interleave, e.g. CAMERA:REAL 3:1 (predecessors §3.2)
+    random_map: source[j] -> sample_instance -> augment_train
+    batch(B, drop_remainder)  -> types.Batch
+    to_iter_dataset -> mp_prefetch(num_workers) -> skip bookkeeping in the main process
+
+- Determinism: every random draw comes from grain's per-position generator (seeded by `seed` and
+  the shard) and batching happens before the worker split, so batch b is the same for any
+  `num_workers`.
+- Skips: an instance with 16 or fewer valid pixels is replaced by the next index of the same
+  source (then the next, ...), deterministically; the skips travel with the batch and are added
+  to `skip_counter` in the main process.
+- Sharding: each process takes a disjoint slice of every source, so a global epoch is split
+  across processes; feed each process's batch to `jax.make_array_from_process_local_data`.
+- Checkpointing: `iter(ds)` gives a grain `DatasetIterator`; save its position with
+  `ocp.args.Composite(data=grain.checkpoint.CheckpointSave(it))` and restore it into a fresh
+  iterator of the same dataset with `grain.checkpoint.CheckpointRestore(it)`.
+"""
+
+from collections.abc import Sequence
+from typing import Any, NamedTuple
+
+import grain
+import numpy as np
+
+from sphere_jax.data import augment as augment_lib
+from sphere_jax.data import sample as sample_lib
+from sphere_jax.data.types import Batch, InstanceRecord, Sample, stack
+
+# How many consecutive unusable instances a training element may skip before giving up.
+MAX_RESAMPLE = 64
+
+
+class DataError(RuntimeError):
+  """Reading or sampling one record failed; the message names the source file or index."""
+
+
+class EvalBatch(NamedTuple):
+  """A fixed-shape evaluation batch with the bookkeeping the padding needs."""
+
+  batch: Batch
+  valid: np.ndarray  # (B,) bool: a usable instance (False: padding, or skipped by the > 16 rule)
+  index: np.ndarray  # (B,) int64 position of the instance in the source; -1 for padding
+
+
+def _describe(source: Any) -> str:
+  root = getattr(source, "root", None)
+  name = type(source).__name__
+  return f"{name}(root={str(root)!r})" if root is not None else name
+
+
+def _read(source: Any, index: int) -> InstanceRecord | None:
+  try:
+    return source[index]
+  except Exception as e:  # a reader error: name what we know, keep the original as cause
+    where = f"record {index} of {_describe(source)}"
+    prefix = getattr(source, "prefix", None)  # NocsTrainSource names an index's file prefix
+    if callable(prefix):
+      try:
+        where += f" ({prefix(index)})"
+      except Exception:  # the original error is the one to report
+        pass
+    raise DataError(f"reading {where} failed: {e!r}") from e
+
+
+def _derive_seed(*ints: int) -> int:
+  """A 32-bit seed from several integers (grain seeds must lie in [0, 2**32))."""
+  return int(np.random.SeedSequence([int(i) for i in ints]).generate_state(1)[0])
+
+
+class _TrainElement:
+  """(source id, index) + rng -> (augmented Sample, skip counts). Picklable."""
+
+  def __init__(self, sources, num_points, crop_size, augment_cfg):
+    self.sources = list(sources)
+    self.num_points = num_points
+    self.crop_size = crop_size
+    self.augment_cfg = augment_cfg
+
+  def __call__(self, element: tuple[int, int], rng: np.random.Generator):
+    source_id, index = element
+    source = self.sources[source_id]
+    skips = sample_lib.SkipCounter()
+    for attempt in range(MAX_RESAMPLE):
+      j = (int(index) + attempt) % len(source)
+      record = _read(source, j)
+      if record is None:
+        skips.record("no_record", f"record {j} of {_describe(source)}")
+        continue
+      try:
+        sample = sample_lib.sample_instance(
+          record, self.num_points, self.crop_size, rng, skips=skips
+        )
+        if sample is not None:
+          sample = augment_lib.augment_train(sample, rng, self.augment_cfg)
+      except Exception as e:
+        raise DataError(f"sampling {record.source!r} (record {j}) failed: {e!r}") from e
+      if sample is not None:
+        return sample, skips.as_array()
+    raise DataError(
+      f"{MAX_RESAMPLE} consecutive unusable instances from record {index} of "
+      f"{_describe(source)} ({skips}); examples: {dict(skips.examples)}"
+    )
+
+
+def _stack_with_skips(elements: Sequence[tuple[Sample, np.ndarray]]) -> tuple[Batch, np.ndarray]:
+  samples, skips = zip(*elements)
+  return stack(list(samples)), np.sum(skips, axis=0)
+
+
+class _CountSkips:
+  """Main-process map after the workers: adds the batch's skips to the counter, drops them."""
+
+  def __init__(self, counter: sample_lib.SkipCounter | None):
+    self.counter = counter
+
+  def __call__(self, batch_and_skips):
+    batch, skips = batch_and_skips
+    if self.counter is not None:
+      self.counter.add_counts(skips)
+    return batch
+
+
+def mixed_indices(
+  lengths: Sequence[int],
+  weights: Sequence[float] | None = None,
+  *,
+  seed: int,
+  shard_index: int = 0,
+  shard_count: int = 1,
+) -> grain.MapDataset:
+  """The infinite, shuffled, mixed stream of (source id, record index) pairs of one process.
+
+  Each source's indices are sharded (`[shard_index::shard_count]`), shuffled afresh every epoch
+  and repeated forever; `MapDataset.mix` interleaves the sources in the integer proportions of
+  `weights` (3:1 gives exactly 3 of source 0 per 1 of source 1 in every run of 4).
+
+  Args:
+    lengths: number of records of each source.
+    weights: mixing proportions, one per source (default: equal).
+    seed: shuffle seed.
+    shard_index: this process (jax.process_index()).
+    shard_count: number of processes (jax.process_count()).
+
+  Returns:
+    MapDataset of (int, int) tuples, of length sys.maxsize.
+  """
+  if not lengths:
+    raise ValueError("need at least one source")
+  if weights is not None and (len(weights) != len(lengths) or min(weights) <= 0):
+    raise ValueError(f"weights {weights} must be positive, one per source ({len(lengths)})")
+  if not 0 <= shard_index < shard_count:
+    raise ValueError(f"shard_index {shard_index} not in [0, shard_count={shard_count})")
+  parts = []
+  for k, n in enumerate(lengths):
+    if n // shard_count + (shard_index < n % shard_count) == 0:
+      raise ValueError(f"source {k} has {n} records: none for shard {shard_index}/{shard_count}")
+    ds = grain.MapDataset.range(n)[shard_index::shard_count]
+    ds = ds.shuffle(seed=_derive_seed(seed, k, shard_index)).repeat()
+    parts.append(ds.map(_Tag(k)))
+  return parts[0] if len(parts) == 1 else grain.MapDataset.mix(parts, weights)
+
+
+class _Tag:
+  def __init__(self, source_id: int):
+    self.source_id = source_id
+
+  def __call__(self, index: int) -> tuple[int, int]:
+    return self.source_id, int(index)
+
+
+def make_train_dataset(
+  sources: Sequence[Any],
+  weights: Sequence[float] | None = None,
+  *,
+  num_points: int,
+  crop_size: int,
+  batch_size: int,
+  seed: int,
+  augment_cfg: augment_lib.AugmentConfig | Any = None,
+  num_workers: int = 2,
+  shard_index: int = 0,
+  shard_count: int = 1,
+  skip_counter: sample_lib.SkipCounter | None = None,
+  prefetch_batches: int = 2,
+) -> grain.IterDataset:
+  """The infinite training stream of fixed-shape `Batch`es of this process.
+
+  Args:
+    sources: record sources (e.g. [camera, real]).
+    weights: mixing proportions, one per source (e.g. config.data.mix_ratio = (3, 1)).
+    num_points: N points per instance.
+    crop_size: S of the square crop.
+    batch_size: per-process batch size.
+    seed: all randomness (shuffles, sampling, augmentation) follows from it.
+    augment_cfg: `config.augment` or an `AugmentConfig`; None: the paper's defaults.
+    num_workers: grain worker processes (0: decode in the main process's threads).
+    shard_index: this process's index (jax.process_index()).
+    shard_count: number of processes (jax.process_count()).
+    skip_counter: receives the counts of skipped instances as batches are consumed.
+    prefetch_batches: batches decoded ahead per worker (or in the main process).
+
+  Returns:
+    An IterDataset of `types.Batch` of NumPy arrays; `iter()` it for a checkpointable iterator.
+  """
+  cfg = augment_lib.AugmentConfig.from_config(augment_cfg or augment_lib.AugmentConfig())
+  indices = mixed_indices(
+    [len(s) for s in sources], weights, seed=seed, shard_index=shard_index, shard_count=shard_count
+  )
+  element = _TrainElement(sources, num_points, crop_size, cfg)
+  ds = indices.random_map(element, seed=_derive_seed(seed, shard_index, 1))
+  ds = ds.batch(batch_size, drop_remainder=True, batch_fn=_stack_with_skips)
+  return _finish(ds, num_workers, prefetch_batches, skip_counter)
+
+
+def _finish(ds, num_workers, prefetch_batches, skip_counter) -> grain.IterDataset:
+  # Batches are built before the worker split, so each thread/worker builds whole batches and
+  # the buffer counts batches, not samples.
+  threads = 1 if num_workers > 0 else 2
+  read = grain.ReadOptions(num_threads=threads, prefetch_buffer_size=max(1, prefetch_batches))
+  it_ds = ds.to_iter_dataset(read)
+  if num_workers > 0:
+    it_ds = it_ds.mp_prefetch(grain.MultiprocessingOptions(num_workers=num_workers))
+  return it_ds.map(_CountSkips(skip_counter))
+
+
+class _EvalElement:
+  """Eval position -> (Sample, valid, index, skip counts); positions >= len pad. Picklable."""
+
+  def __init__(self, source, num_points, crop_size, seed):
+    self.source = source
+    self.num_points = num_points
+    self.crop_size = crop_size
+    self.seed = seed
+
+  def __call__(self, index: int):
+    skips = sample_lib.SkipCounter()
+    sample = None
+    record = _read(self.source, index) if index < len(self.source) else None
+    if index < len(self.source) and record is None:
+      skips.record("no_record", f"record {index} of {_describe(self.source)}")
+    if record is not None:
+      try:
+        sample = sample_lib.sample_for_test(
+          record, self.num_points, self.crop_size, self.seed, index, skips=skips
+        )
+      except Exception as e:
+        raise DataError(f"sampling {record.source!r} (record {index}) failed: {e!r}") from e
+    valid = sample is not None
+    if sample is None:
+      sample = sample_lib.empty_sample(self.num_points, self.crop_size)
+    position = index if index < len(self.source) else -1
+    return sample, valid, position, skips.as_array()
+
+
+def _stack_eval(elements) -> tuple[EvalBatch, np.ndarray]:
+  samples, valid, index, skips = zip(*elements)
+  batch = EvalBatch(stack(list(samples)), np.array(valid, bool), np.array(index, np.int64))
+  return batch, np.sum(skips, axis=0)
+
+
+def make_eval_dataset(
+  source: Any,
+  *,
+  num_points: int,
+  crop_size: int,
+  batch_size: int,
+  seed: int,
+  num_workers: int = 0,
+  skip_counter: sample_lib.SkipCounter | None = None,
+  prefetch_batches: int = 2,
+) -> grain.IterDataset:
+  """Every instance of `source` once, in order, no augmentation, as fixed-shape `EvalBatch`es.
+
+  The last batch is padded to `batch_size` with placeholders (`valid` False, `index` -1).
+  Instances the > 16 pixel rule skips keep their slot with `valid` False (the caller reports
+  them as missed detections, as VI-Net writes identity poses). Instance i is sampled with
+  `sample.sample_for_test(record, ..., seed, index=i)`.
+
+  Returns:
+    An IterDataset of ceil(len(source) / batch_size) `EvalBatch`es.
+  """
+  n = len(source)
+  if n == 0:
+    raise ValueError(f"{_describe(source)} is empty")
+  padded = -(-n // batch_size) * batch_size
+  ds = grain.MapDataset.range(padded).map(_EvalElement(source, num_points, crop_size, seed))
+  ds = ds.batch(batch_size, drop_remainder=True, batch_fn=_stack_eval)
+  return _finish(ds, num_workers, prefetch_batches, skip_counter)

@@ -1,0 +1,385 @@
+"""Derives the `*_label.pkl` and list files the NOCS readers need from the official downloads.
+
+    python -m sphere_jax.data.prepare nocs --root DIR \
+        [--splits camera_train camera_val real_train real_test] [--seed 0] [--workers 4]
+
+For each split it reads (or, when missing, writes) `<source>/<split>_list_all.txt`, then for
+every image computes the per-instance pose and size from the NOCS map, depth and object
+models, writes `<prefix>_label.pkl` (DPDN's keys, `nocs.write_label`) and lists the images
+that got a label in `<source>/<split>_list.txt` (e.g. camera/train_list.txt), then prints
+what it skipped and why. It follows Self-DPDN's `data_processing.py` (itself SPD's):
+
+* Pose. CAMERA: similarity transform from the NOCS points (coord - 0.5) of the mask pixels
+  with depth to their back-projected depth points, by Umeyama inside RANSAC (128
+  hypotheses of 5 points, inlier threshold a tenth of the NOCS point diameter times the
+  hypothesis scale, refit on the best inlier set, failure below 10% inliers), so the
+  scale is the NOCS -> metric factor. REAL (the official release ships no train poses):
+  `cv2.solvePnP` of scale * (coord - 0.5) against the pixels of the whole mask, with the
+  scale ||dims|| from the model's bbox file `obj_models/real_<split>/<model>.txt`; if that
+  file is missing, the CAMERA Umeyama path instead. An image where any alignment fails is
+  skipped, as DPDN does.
+* Size (NOCS-normalised dims; metric size = scale * size). CAMERA: `bbox.txt` row 0 - row 1
+  of `obj_models/<split>/<synset>/<model>/` when present (DPDN), else twice the largest
+  |coordinate| of the model's points in `obj_models/camera_<split>.pkl` (SPD's
+  `model_sizes`; for SPD's re-centred mug models this differs slightly from bbox.txt).
+  REAL: dims / ||dims|| from the bbox file, else the same rule on `real_<split>.pkl`.
+* Filtering: meta lines of class 0 or absent from the mask are ignored; the broken mug
+  model b9be7cfe653740eb7633a2dd89cec754 is dropped; instances with < 64 mask pixels with
+  depth are dropped; an image with an instance box wider than 600 or taller than 440
+  pixels (a CAMERA rendering error) or without instances is dropped.
+
+The RANSAC is NumPy, not `sphere_jax.geometry.procrustes`: this offline tool sees a new
+point count per instance, and a jitted solver would recompile for each. Each image draws
+from its own generator seeded by (seed, image index), so results do not depend on
+--workers. Unlike the reference's one-at-a-time loop, hypotheses are scored in chunks,
+stopping early with the reference's 0.99 confidence rule between chunks.
+"""
+
+import argparse
+import concurrent.futures
+import functools
+import glob
+import multiprocessing
+import os
+import pickle
+import sys
+from typing import NamedTuple
+
+import cv2
+import numpy as np
+import tqdm
+
+from sphere_jax.data.formats import images, nocs
+
+SPLITS = {
+  "camera_train": ("camera", "train"),
+  "camera_val": ("camera", "val"),
+  "real_train": ("real", "train"),
+  "real_test": ("real", "test"),
+}
+DEFAULT_SPLITS = ("camera_train", "real_train")
+MIN_DEPTH_PIXELS = 64
+MAX_BOX_WIDTH, MAX_BOX_HEIGHT = 600, 440
+NUM_HYPOTHESES = 128
+SAMPLE_SIZE = 5
+MIN_INLIER_RATIO = 0.1
+
+
+def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+  """Least-squares similarity dst ~ s R src + t (Umeyama 1991), batched over leading axes.
+
+  Args:
+    src: (..., N, 3) points.
+    dst: (..., N, 3) corresponding points.
+
+  Returns:
+    scale (...,), rotation (..., 3, 3) with det +1, translation (..., 3). A degenerate
+    sample (no spread in src) gets scale 0.
+  """
+  src = np.asarray(src, np.float64)
+  dst = np.asarray(dst, np.float64)
+  mu_src, mu_dst = src.mean(-2), dst.mean(-2)
+  a, b = src - mu_src[..., None, :], dst - mu_dst[..., None, :]
+  cov = np.einsum("...ni,...nj->...ij", b, a) / src.shape[-2]
+  u, d, vt = np.linalg.svd(cov)
+  # Reflection guard: flip the weakest axis when U V^T would be a reflection (eq. 39-40).
+  sign = np.sign(np.linalg.det(u) * np.linalg.det(vt))
+  sign = np.where(sign == 0, 1.0, sign)
+  flip = np.stack([np.ones_like(sign), np.ones_like(sign), sign], -1)
+  rotation = np.einsum("...ij,...j,...jk->...ik", u, flip, vt)
+  var_src = (a**2).sum((-1, -2)) / src.shape[-2]
+  trace = (d * flip).sum(-1)
+  scale = np.where(var_src > 1e-12, trace / np.maximum(var_src, 1e-12), 0.0)
+  translation = mu_dst - scale[..., None] * np.einsum("...ij,...j->...i", rotation, mu_src)
+  return scale, rotation, translation
+
+
+def ransac_umeyama(
+  src: np.ndarray, dst: np.ndarray, rng: np.random.Generator
+) -> tuple[float, np.ndarray, np.ndarray, float]:
+  """Robust similarity transform dst ~ s R src + t, as NOCS/SPD `estimateSimilarityTransform`.
+
+  Args:
+    src: (N, 3) NOCS points (coord - 0.5).
+    dst: (N, 3) camera-frame points (metres).
+    rng: hypothesis sampler.
+
+  Returns:
+    (scale, rotation (3, 3), translation (3,), inlier ratio of the best hypothesis).
+
+  Raises:
+    ValueError: when the best hypothesis has fewer than MIN_INLIER_RATIO inliers.
+  """
+  src = np.asarray(src, np.float64)
+  dst = np.asarray(dst, np.float64)
+  n = len(src)
+  threshold = 0.1 * 2.0 * np.linalg.norm(src - src.mean(0), axis=1).max()
+  chunk = max(1, min(NUM_HYPOTHESES, (1 << 21) // max(n, 1)))
+  best_ratio, best_inliers = 0.0, np.arange(n)
+  done = 0
+  while done < NUM_HYPOTHESES:
+    count = min(chunk, NUM_HYPOTHESES - done)
+    picks = rng.integers(n, size=(count, SAMPLE_SIZE))
+    scale, rotation, translation = umeyama(src[picks], dst[picks])
+    fitted = scale[:, None, None] * np.einsum("hij,nj->hni", rotation, src)
+    residual = np.linalg.norm(dst[None] - fitted - translation[:, None], axis=-1)
+    inliers = residual < (scale * threshold)[:, None]
+    counts = inliers.sum(1)
+    best = int(np.argmax(counts))
+    if counts[best] / n > best_ratio:
+      best_ratio, best_inliers = counts[best] / n, np.flatnonzero(inliers[best])
+    done += count
+    if 1.0 - (1.0 - best_ratio**SAMPLE_SIZE) ** done > 0.99:
+      break
+  if best_ratio < MIN_INLIER_RATIO:
+    raise ValueError(f"best RANSAC hypothesis has only {best_ratio:.1%} inliers")
+  scale, rotation, translation = umeyama(src[best_inliers], dst[best_inliers])
+  return float(scale), rotation, translation, best_ratio
+
+
+def solve_pnp(
+  object_points: np.ndarray, pixels: np.ndarray, intrinsics: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+  """Pose (R (3, 3), t (3,)) of (N, 3) object points seen at (N, 2) pixels (u, v)."""
+  fx, fy, cx, cy = np.asarray(intrinsics, np.float64)
+  k = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+  ok, rvec, tvec = cv2.solvePnP(
+    np.asarray(object_points, np.float64), np.asarray(pixels, np.float64), k, np.zeros(4)
+  )
+  if not ok:
+    raise ValueError("cv2.solvePnP failed")
+  return cv2.Rodrigues(rvec)[0], tvec.reshape(3)
+
+
+@functools.cache
+def _load_model_points(path: str) -> dict[str, np.ndarray]:
+  """model id -> (1024, 3) points of an obj_models pickle; {} if absent. Once per process."""
+  if not os.path.isfile(path):
+    return {}
+  with open(path, "rb") as f:
+    return pickle.load(f)
+
+
+class ModelSizes:
+  """NOCS-normalised box dims (and, for REAL, the metric scale) of the object models."""
+
+  def __init__(self, root: str, source: str, split: str):
+    self.root, self.source, self.split = root, source, split
+
+  def lookup(self, line: images.MetaLine) -> tuple[np.ndarray, float | None] | None:
+    """(sizes (3,), metric scale or None) of a meta line's model, or None if unknown.
+
+    Raises:
+      ValueError: for a model file that cannot be parsed (the message names it).
+    """
+    models = os.path.join(self.root, "obj_models")
+    if self.source == "camera":
+      path = os.path.join(models, self.split, line.synset, line.model_id, "bbox.txt")
+      if os.path.isfile(path):
+        bbox = _read_numbers(path, 6).reshape(2, 3)
+        return (bbox[0] - bbox[1]).astype(np.float32), None
+    else:
+      path = os.path.join(models, f"real_{self.split}", line.model_id + ".txt")
+      if os.path.isfile(path):
+        dims = _read_numbers(path, 3)
+        scale = float(np.linalg.norm(dims))
+        return (dims / scale).astype(np.float32), scale
+    pickle_path = os.path.join(models, f"{self.source}_{self.split}.pkl")
+    points = _load_model_points(pickle_path).get(line.model_id)
+    if points is None:
+      return None
+    return (2.0 * np.abs(np.asarray(points)).max(0)).astype(np.float32), None
+
+
+def _read_numbers(path: str, count: int) -> np.ndarray:
+  try:
+    values = np.loadtxt(path).reshape(-1)
+  except ValueError as e:
+    raise ValueError(f"cannot parse {path}: {e}") from e
+  if values.size != count or not np.all(np.isfinite(values)) or not np.any(values):
+    raise ValueError(f"{path} should hold {count} finite numbers, not all 0")
+  return values
+
+
+def image_list(root: str, source: str, split: str) -> list[str]:
+  """Entries of `<source>/<split>_list_all.txt`, written from the folders when missing."""
+  path = os.path.join(root, source, f"{split}_list_all.txt")
+  if os.path.isfile(path):
+    return nocs.read_list(path)
+  split_dir = os.path.join(root, source, split)
+  if not os.path.isdir(split_dir):
+    raise FileNotFoundError(f"neither {path} nor the image folder {split_dir} exists")
+  entries = []
+  for scene in sorted(os.listdir(split_dir)):
+    for color in sorted(glob.glob(os.path.join(split_dir, scene, "*_color.png"))):
+      entries.append(f"{split}/{scene}/{os.path.basename(color).split('_')[0]}")
+  with open(path, "w") as f:
+    f.writelines(entry + "\n" for entry in entries)
+  return entries
+
+
+def _backproject(pixels: np.ndarray, z: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
+  """(N, 3) camera-frame points of (N, 2) (row, col) pixels at depths (N,)."""
+  fx, fy, cx, cy = intrinsics
+  return np.stack([(pixels[:, 1] - cx) * z / fx, (pixels[:, 0] - cy) * z / fy, z], -1)
+
+
+class _Task(NamedTuple):
+  root: str
+  source: str
+  entry: str
+  models: ModelSizes
+  seed: tuple[int, int]
+
+
+def annotate_image(task: _Task) -> tuple[nocs.NocsLabel | None, list[tuple[str, str]]]:
+  """Label of one image (or None) and the (reason, file) pairs it skipped."""
+  prefix = os.path.join(task.root, task.source, task.entry)
+  intrinsics = nocs.intrinsics_for(task.source).astype(np.float64)
+  skips = []
+  try:
+    rgb = images.load_color(prefix + "_color.png")
+    depth = images.load_depth(prefix + "_depth.png")
+    images.check_size(prefix + "_depth.png", depth, rgb.shape[:2], prefix + "_color.png")
+    ids = images.load_mask(prefix + "_mask.png")
+    images.check_size(prefix + "_mask.png", ids, rgb.shape[:2], prefix + "_color.png")
+    coord = images.load_coord(prefix + "_coord.png")
+    images.check_size(prefix + "_coord.png", coord, rgb.shape[:2], prefix + "_color.png")
+    meta = images.read_meta(prefix + "_meta.txt")
+  except (OSError, ValueError) as e:
+    return None, [("unreadable or missing file", str(e))]
+  rng = np.random.default_rng(task.seed)
+  present = set(np.unique(ids).tolist()) - {images.MASK_BACKGROUND}
+  rows = []
+  for line in meta:
+    if line.class_id == 0 or line.instance_id not in present:
+      continue
+    where = f"{prefix}_meta.txt (instance {line.instance_id})"
+    if line.model_id == nocs.BAD_MODEL_ID:
+      skips.append(("broken mug model b9be7cfe", where))
+      continue
+    mask = ids == line.instance_id
+    bbox = images.bbox_of_mask(mask)
+    if bbox[3] - bbox[1] > MAX_BOX_WIDTH or bbox[2] - bbox[0] > MAX_BOX_HEIGHT:
+      return None, [("box larger than 600x440 (rendering error)", where)]
+    valid = mask & (depth > 0)
+    if np.count_nonzero(valid) < MIN_DEPTH_PIXELS:
+      skips.append((f"< {MIN_DEPTH_PIXELS} pixels with depth", where))
+      continue
+    try:
+      size = task.models.lookup(line)
+    except ValueError as e:
+      skips.append((f"unreadable object model file ({e})", where))
+      continue
+    if size is None:
+      skips.append(("no object model size", where))
+      continue
+    sizes, metric_scale = size
+    try:
+      if metric_scale is not None:
+        pixels = np.argwhere(mask)
+        object_points = metric_scale * (np.clip(coord[mask], 0.0, 1.0) - 0.5)
+        rotation, translation = solve_pnp(object_points, pixels[:, ::-1], intrinsics)
+        scale = metric_scale
+      else:
+        pixels = np.argwhere(valid)
+        points = _backproject(pixels, depth[valid].astype(np.float64), intrinsics)
+        nocs_points = np.clip(coord[valid], 0.0, 1.0) - 0.5
+        scale, rotation, translation, _ = ransac_umeyama(nocs_points, points, rng)
+    except (ValueError, cv2.error) as e:
+      return None, [(f"alignment failed ({e})", where)]
+    rows.append((line, bbox, scale, sizes, rotation, translation))
+  if not rows:
+    return None, skips + [("no valid instances", prefix + "_meta.txt")]
+  label = nocs.NocsLabel(
+    class_ids=np.array([r[0].class_id for r in rows], np.int32),
+    bboxes=np.stack([r[1] for r in rows]),
+    scales=np.array([r[2] for r in rows], np.float32),
+    sizes=np.stack([r[3] for r in rows]).astype(np.float32),
+    rotations=np.stack([r[4] for r in rows]).astype(np.float32),
+    translations=np.stack([r[5] for r in rows]).astype(np.float32),
+    instance_ids=np.array([r[0].instance_id for r in rows], np.int32),
+    model_list=[r[0].model_id for r in rows],
+    handle_visibility=np.ones(len(rows), bool),
+  )
+  return label, skips
+
+
+class SplitSummary(NamedTuple):
+  """What `prepare_split` did."""
+
+  split: str
+  images: int  # images listed in <split>_list_all.txt
+  labelled: int  # images that got a label (the lines of <split>_list.txt)
+  instances: int  # instances in those labels
+  skips: images.SkipLog
+
+
+def prepare_split(
+  root: str, name: str, seed: int = 0, workers: int = 1, progress: bool = True
+) -> SplitSummary:
+  """Writes the labels and `<split>_list.txt` of one split ('camera_train', ...)."""
+  if name not in SPLITS:
+    raise ValueError(f"unknown split {name!r}; choose from {sorted(SPLITS)}")
+  root = os.path.abspath(root)
+  source, split = SPLITS[name]
+  entries = image_list(root, source, split)
+  models = ModelSizes(root, source, split)
+  tasks = [_Task(root, source, entry, models, (seed, i)) for i, entry in enumerate(entries)]
+  skips = images.SkipLog()
+  labelled, instances = [], 0
+  with (
+    concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+    if workers > 1
+    else _InProcess() as pool
+  ):
+    results = pool.map(annotate_image, tasks, chunksize=16)
+    for task, (label, skipped) in tqdm.tqdm(
+      zip(tasks, results), total=len(tasks), desc=name, disable=not progress
+    ):
+      for reason, path in skipped:
+        skips.add(reason, path)
+      if label is not None:
+        nocs.write_label(os.path.join(root, source, task.entry + "_label.pkl"), label)
+        labelled.append(task.entry)
+        instances += len(label.instance_ids)
+  with open(os.path.join(root, source, f"{split}_list.txt"), "w") as f:
+    f.writelines(entry + "\n" for entry in labelled)
+  return SplitSummary(name, len(entries), len(labelled), instances, skips)
+
+
+class _InProcess:
+  """The `map` of an executor, run in this process (workers <= 1)."""
+
+  def __enter__(self):
+    return self
+
+  def __exit__(self, *exc):
+    return False
+
+  def map(self, fn, iterable, chunksize=1):
+    del chunksize
+    return map(fn, iterable)
+
+
+def main(argv: list[str] | None = None) -> int:
+  parser = argparse.ArgumentParser(prog="python -m sphere_jax.data.prepare", description=__doc__)
+  commands = parser.add_subparsers(dest="dataset", required=True)
+  nocs_parser = commands.add_parser("nocs", help="CAMERA25 / REAL275 labels and lists")
+  nocs_parser.add_argument("--root", required=True, help="folder holding camera/, real/, ...")
+  nocs_parser.add_argument("--splits", nargs="+", default=list(DEFAULT_SPLITS), choices=SPLITS)
+  nocs_parser.add_argument("--seed", type=int, default=0, help="RANSAC seed")
+  nocs_parser.add_argument("--workers", type=int, default=1, help="processes")
+  nocs_parser.add_argument("--quiet", action="store_true", help="no progress bar")
+  args = parser.parse_args(argv)
+  for name in args.splits:
+    summary = prepare_split(args.root, name, args.seed, args.workers, not args.quiet)
+    print(
+      f"{name}: {summary.labelled}/{summary.images} images labelled, "
+      f"{summary.instances} instances; skipped:\n{summary.skips.summary()}"
+    )
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

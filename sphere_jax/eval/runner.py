@@ -1,0 +1,122 @@
+"""Runs a test set through a `Predictor` and writes one standard NOCS result pickle per image.
+
+The pickles carry the keys of predecessors.md §4-5 (gt_* copied from the test source, pred_*
+from the predictor, RTs with 3x3 = R ||s||, scales s / ||s||), so `evaluate.py --results` and
+other methods' scorers read them alike. Only valid detections (> 16 mask pixels with depth)
+are written as predictions: an image without one gets empty prediction arrays rather than
+VI-Net's identity-pose placeholders, which would only add false positives.
+"""
+
+import os
+import pickle
+from typing import NamedTuple
+
+import numpy as np
+from tqdm import tqdm
+
+from sphere_jax.data import sample as sample_lib
+from sphere_jax.data.formats import nocs
+from sphere_jax.inference import Predictor, pose_matrices
+
+
+class RunStats(NamedTuple):
+  images: int
+  instances: int
+  skipped: int  # detections without enough valid depth pixels
+  # With ground-truth masks, detection j is ground truth instance j, so the predicted NOCS
+  # can be scored directly (the paper's Table compare_error): per instance (K, M, 3) arrays.
+  pred_nocs: np.ndarray | None
+  gt_nocs: np.ndarray | None
+
+
+def _write_pickle(path: str, result: dict) -> None:
+  os.makedirs(os.path.dirname(path), exist_ok=True)
+  tmp = path + ".tmp"
+  with open(tmp, "wb") as f:
+    pickle.dump(result, f)
+  os.replace(tmp, path)
+
+
+def _result(image: nocs.TestImage, keep: np.ndarray, rts, scales) -> dict:
+  return {
+    "image_path": image.prefix,
+    "gt_class_ids": image.gt_class_ids,
+    "gt_bboxes": image.gt_bboxes,
+    "gt_RTs": image.gt_RTs,
+    "gt_scales": image.gt_scales,
+    "gt_handle_visibility": image.gt_handle_visibility,
+    "pred_class_ids": (image.class_ids[keep] + 1).astype(np.int32),
+    "pred_bboxes": image.bboxes[keep],
+    "pred_scores": image.scores[keep],
+    "pred_RTs": rts.astype(np.float32),
+    "pred_scales": scales.astype(np.float32),
+  }
+
+
+def write_results(
+  predictor: Predictor,
+  source,
+  out_dir: str,
+  *,
+  max_images: int | None = None,
+  gt_masks: bool = False,
+  progress: bool = True,
+) -> RunStats:
+  """Predicts every test image of `source` and writes `<out_dir>/<image name>.pkl`."""
+  cfg = predictor.config
+  num = len(source) if max_images is None else min(max_images, len(source))
+  pending: list[tuple[nocs.TestImage, np.ndarray]] = []
+  samples: list = []
+  pred_nocs, gt_nocs = [], []
+  instances = skipped = 0
+
+  def flush():
+    nonlocal samples, pending
+    if samples:
+      out = predictor.predict_samples(samples)
+      rts, scales = pose_matrices(out)
+    offset = 0
+    for image, keep in pending:
+      k = int(keep.sum())
+      sl = slice(offset, offset + k)
+      empty = (np.zeros((0, 4, 4)), np.zeros((0, 3)))
+      r, s = (rts[sl], scales[sl]) if k else empty
+      _write_pickle(os.path.join(out_dir, image.name), _result(image, keep, r, s))
+      if gt_masks and k:
+        pred_nocs.append(out.nocs[sl])
+        gt_rot = image.gt_RTs[keep][:, :3, :3]
+        gt_rot = gt_rot / np.cbrt(np.linalg.det(gt_rot))[:, None, None]
+        gt_nocs.append(_gt_nocs(predictor, gt_rot, image.symmetric[keep]))
+      offset += k
+    samples, pending = [], []
+
+  for i in tqdm(range(num), disable=not progress, desc="predict", dynamic_ncols=True):
+    image = source[i]
+    keep = np.zeros(len(image.class_ids), bool)
+    for j in np.flatnonzero(image.valid):
+      record = nocs.detection_record(image, int(j))
+      s = sample_lib.sample_for_test(
+        record, cfg.data.num_points, cfg.model.crop_size, predictor.seed, instances
+      )
+      if s is None:
+        continue
+      keep[j] = True
+      samples.append(s)
+      instances += 1
+    skipped += int(len(keep) - keep.sum())
+    pending.append((image, keep))
+    if len(samples) >= predictor.batch_size:
+      flush()
+  flush()
+  cat = lambda xs: np.concatenate(xs) if xs else None
+  return RunStats(num, instances, skipped, cat(pred_nocs), cat(gt_nocs))
+
+
+def _gt_nocs(predictor: Predictor, rotations: np.ndarray, symmetric: np.ndarray) -> np.ndarray:
+  """O_gt = R^T A per instance, symmetric rotations canonicalised as in training."""
+  from sphere_jax.data.augment import canonical_symmetric_rotation
+  from sphere_jax.models.spherepose import model_grid
+
+  anchors = model_grid(predictor.config.model).anchors
+  rots = [canonical_symmetric_rotation(r) if sym else r for r, sym in zip(rotations, symmetric)]
+  return np.einsum("mi,kij->kmj", anchors, np.stack(rots))

@@ -1,0 +1,211 @@
+"""Spherical grids of the paper's grid ablation (Table ablation_grid), behind one interface.
+
+The model bins point directions into M cells and attaches one token to each cell's anchor:
+
+  * 'healpix': HEALPix, 12 nside^2 equal-area cells (the paper's choice; nside 8 -> 768),
+    anchors = pixel centres, cells = exact HEALPix pixels (`healpix.vec2pix`).
+  * 'equirectangular': uniform bins in polar angle theta in [0, pi] (n_lat rows) and
+    azimuth phi in [0, 2 pi) (n_lon columns); the paper uses 28 x 28 = 784 cells. Cell
+    i_lat * n_lon + i_lon, anchors at bin centres. theta = pi is clamped into the last row
+    and phi wraps. (VI-Net's own 64 x 64 map rounds to the nearest bin instead; the paper's
+    figure shows bins, so bins it is.)
+  * 'super_fibonacci': M = 768 nearly uniform cells from a Fibonacci spiral (see below).
+
+Super-Fibonacci on S^2, the decision. Alexa's Super-Fibonacci spirals (CVPR 2022) sample
+S^3 (unit quaternions, i.e. SO(3)): sample i at s = i + 1/2 gets an equal-volume radius
+sqrt(s / M) and two azimuths 2 pi s / sqrt(2) and 2 pi s / psi. A grid on the 2-sphere has
+one fewer dimension, and the same construction there - equal-area height plus one
+irrational azimuth step - is the spherical Fibonacci lattice that Super-Fibonacci extends
+(Gonzalez 2010; Keinert et al. 2015):
+
+    z_i = 1 - (2 i + 1) / M,   phi_i = 2 pi frac(i / Phi),   Phi = (1 + sqrt 5) / 2.
+
+The literal alternative, rotating a fixed axis by Alexa's M quaternions (the Hopf map), is
+far less uniform on S^2: measured at M = 768, its closest pair of anchors is 2.5 deg apart
+(lattice: 6.4 deg), its covering radius is 8.3 deg (lattice: 5.6 deg, HEALPix centres:
+5.8 deg), and its largest cell is 3.4x its smallest (lattice: 1.2x, as HEALPix). The paper
+calls the Super-Fibonacci grid "nearly uniform" and places it just below HEALPix, which
+matches the lattice, so the lattice is what we implement. Cells are the Voronoi cells of
+the anchors (a direction goes to its nearest anchor; ties to the lowest index).
+
+Every `cell_of` maps xyz (..., 3) (any length, any float dtype) to int32 (...) cell ids in
+[0, M), is pure jnp and jit/vmap-able. For all grids the zero vector is binned as +z
+(into the cell containing the north pole) and a direction with a non-finite component
+gets -1, an id that `jax.ops.segment_*` and `projection.project_to_cells` drop.
+"""
+
+import functools
+import math
+import operator
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sphere_jax.geometry import healpix
+
+GRID_NAMES = ("healpix", "equirectangular", "super_fibonacci")
+_GOLDEN_RATIO = (1 + math.sqrt(5)) / 2
+
+
+class SphericalGrid(NamedTuple):
+  """A partition of the sphere into `num_cells` cells, each with an anchor direction."""
+
+  name: str
+  num_cells: int  # M, static
+  anchors: np.ndarray  # (M, 3) float32 unit vectors, read-only NumPy constant
+  cell_of: Callable  # xyz (..., 3) -> int32 (...) cell ids in [0, M)
+
+
+def _positive_int(value, what: str) -> int:
+  try:
+    if isinstance(value, bool):
+      raise TypeError
+    n = operator.index(value)
+  except TypeError:
+    raise ValueError(f"{what} must be a positive int, got {value!r}.") from None
+  if n < 1:
+    raise ValueError(f"{what} must be a positive int, got {n}.")
+  return n
+
+
+def _frozen(anchors: np.ndarray) -> np.ndarray:
+  anchors = np.ascontiguousarray(anchors, dtype=np.float32)
+  anchors.flags.writeable = False  # shared by every caller through the cache
+  return anchors
+
+
+def _float_xyz(xyz):
+  xyz = jnp.asarray(xyz)
+  if xyz.ndim < 1 or xyz.shape[-1] != 3:
+    raise ValueError(f"cell_of: xyz must have shape (..., 3), got {xyz.shape}.")
+  return xyz.astype(jnp.promote_types(xyz.dtype, jnp.float32))
+
+
+def _finite(xyz):
+  return jnp.all(jnp.isfinite(xyz), axis=-1)
+
+
+# --- HEALPix -----------------------------------------------------------------------------
+
+
+def healpix_grid(nside: int = 8, nest: bool = False) -> SphericalGrid:
+  """HEALPix grid with 12 nside^2 cells; RING order unless `nest`."""
+  healpix.nside2npix(nside)  # validates nside
+  return _healpix_grid(int(nside), bool(nest))
+
+
+@functools.lru_cache(maxsize=None)
+def _healpix_grid(nside: int, nest: bool) -> SphericalGrid:
+  # Evaluate eagerly even when the model is built inside a jit trace.
+  with jax.ensure_compile_time_eval():
+    anchors = np.asarray(healpix.anchors(nside, nest=nest))
+  return SphericalGrid(
+    name="healpix",
+    num_cells=healpix.nside2npix(nside),
+    anchors=_frozen(anchors),
+    cell_of=functools.partial(healpix.vec2pix, nside, nest=nest),
+  )
+
+
+# --- Equirectangular ---------------------------------------------------------------------
+
+
+def equirectangular_grid(n_lat: int = 28, n_lon: int = 28) -> SphericalGrid:
+  """Uniform theta x phi bins: n_lat rows from the north pole, n_lon columns from phi = 0."""
+  return _equirectangular_grid(_positive_int(n_lat, "n_lat"), _positive_int(n_lon, "n_lon"))
+
+
+@functools.lru_cache(maxsize=None)
+def _equirectangular_grid(n_lat: int, n_lon: int) -> SphericalGrid:
+  theta = (np.arange(n_lat) + 0.5) * (np.pi / n_lat)
+  phi = (np.arange(n_lon) + 0.5) * (2 * np.pi / n_lon)
+  theta, phi = np.meshgrid(theta, phi, indexing="ij")  # cell = i_lat * n_lon + i_lon
+  anchors = np.stack(
+    [np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)], axis=-1
+  ).reshape(-1, 3)
+
+  def cell_of(xyz):
+    xyz = _float_xyz(xyz)
+    x, y, z = xyz[..., 0], xyz[..., 1], xyz[..., 2]
+    dtype = xyz.dtype
+    zero = (x == 0) & (y == 0) & (z == 0)
+    # atan2 of (rho, z) is accurate at the poles (arccos is not) and needs no unit length.
+    theta = jnp.arctan2(jnp.hypot(x, y), z)
+    phi = jnp.arctan2(y, x)
+    phi = jnp.where(phi < 0, phi + jnp.asarray(2 * np.pi, dtype), phi)
+    i_lat = jnp.floor(theta * jnp.asarray(n_lat / np.pi, dtype)).astype(jnp.int32)
+    i_lon = jnp.floor(phi * jnp.asarray(n_lon / (2 * np.pi), dtype)).astype(jnp.int32)
+    # theta = pi belongs to the last row; phi rounding up to 2 pi wraps to column 0.
+    cell = jnp.minimum(i_lat, n_lat - 1) * n_lon + i_lon % n_lon
+    cell = jnp.where(zero, 0, cell)
+    return jnp.where(_finite(xyz), cell, -1).astype(jnp.int32)
+
+  return SphericalGrid("equirectangular", n_lat * n_lon, _frozen(anchors), cell_of)
+
+
+# --- Super-Fibonacci (spherical Fibonacci lattice) ---------------------------------------
+
+
+def fibonacci_anchors(num_cells: int) -> np.ndarray:
+  """(M, 3) float64 spherical Fibonacci lattice (module docstring), z from +1 down to -1."""
+  m = _positive_int(num_cells, "num_cells")
+  i = np.arange(m, dtype=np.float64)
+  z = 1 - (2 * i + 1) / m
+  phi = 2 * np.pi * np.mod(i / _GOLDEN_RATIO, 1.0)
+  rho = np.sqrt((1 - z) * (1 + z))
+  return np.stack([rho * np.cos(phi), rho * np.sin(phi), z], axis=-1)
+
+
+def super_fibonacci_grid(num_cells: int = 768) -> SphericalGrid:
+  """Voronoi cells of the `num_cells`-point spherical Fibonacci lattice."""
+  return _super_fibonacci_grid(_positive_int(num_cells, "num_cells"))
+
+
+@functools.lru_cache(maxsize=None)
+def _super_fibonacci_grid(num_cells: int) -> SphericalGrid:
+  anchors = _frozen(fibonacci_anchors(num_cells))
+
+  def cell_of(xyz):
+    xyz = _float_xyz(xyz)
+    a = jnp.asarray(anchors, xyz.dtype)
+    # Nearest anchor = largest dot product (scale-free, so xyz need not be unit length).
+    # Written elementwise rather than as a matmul: XLA fuses it into the argmax, so the
+    # (..., M) scores are never stored (N = 2048 points, M = 768), and no reduced-precision
+    # (TF32) matmul can misplace directions near cell edges. argmax ties -> lowest index.
+    x, y, z = (xyz[..., k, None] for k in range(3))
+    scores = x * a[:, 0] + y * a[:, 1] + z * a[:, 2]
+    cell = jnp.argmax(scores, axis=-1).astype(jnp.int32)  # zero vector: all 0 -> anchor 0
+    return jnp.where(_finite(xyz), cell, -1)
+
+  return SphericalGrid("super_fibonacci", num_cells, anchors, cell_of)
+
+
+# --- Selection by name -------------------------------------------------------------------
+
+
+def get(
+  name: str,
+  *,
+  nside: int = 8,
+  nest: bool = False,
+  equirect_shape: tuple[int, int] = (28, 28),
+  fibonacci_cells: int = 768,
+) -> SphericalGrid:
+  """The grid called `name`; only that grid's own arguments are read (and validated).
+
+  Called by the model as `get(cfg.grid, nside=cfg.nside, nest=cfg.nest,
+  equirect_shape=tuple(cfg.equirect_shape), fibonacci_cells=cfg.fibonacci_cells)`.
+  """
+  if name == "healpix":
+    return healpix_grid(nside, nest)
+  if name == "equirectangular":
+    shape = tuple(equirect_shape)
+    if len(shape) != 2:
+      raise ValueError(f"equirect_shape must be (n_lat, n_lon), got {equirect_shape!r}.")
+    return equirectangular_grid(*shape)
+  if name == "super_fibonacci":
+    return super_fibonacci_grid(fibonacci_cells)
+  raise ValueError(f"Unknown grid {name!r}; choose one of {', '.join(GRID_NAMES)}.")

@@ -1,0 +1,225 @@
+"""PointNet++ MSG (VI-Net's `PointNet2MSG`) and ColorPointNet++, in Flax NNX.
+
+The layer table is DESIGN §2 / predecessors §1.4: four multi-scale set-abstraction (SA) levels
+and four feature-propagation (FP) levels, every layer a 1x1 convolution without bias (here a
+bias-free Dense on the channel axis) + BatchNorm + ReLU, max-pooled over each neighbourhood.
+
+ColorPointNet++ (the paper's SO(3)-invariant backbone) is `PointNet2MSG(3, use_xyz=False)` on
+RGB: xyz then only drives sampling (FPS), grouping (ball query) and interpolation (3-NN), all
+functions of distances, so for a rotation about the origin the features do not change (up to
+floating-point ties). With `use_xyz=True` the neighbour-minus-centre offsets are features too
+(VI-Net's t/s net, the paper's PointNet++ ablation) and the output is not invariant.
+
+Parameter counts with the default table: in_features=3, use_xyz=False: 1,389,664;
+in_features=3, use_xyz=True: 1,391,104 (BatchNorm scale and bias included; running statistics
+are `nnx.BatchStat`, not parameters).
+
+BatchNorm follows PyTorch's defaults (momentum 0.1, i.e. flax momentum 0.9; eps 1e-5) and
+normalises over every axis but channels, so under a global-view `jit` over a sharded batch the
+statistics are those of the global batch. One difference remains: PyTorch updates the running
+variance with the unbiased batch variance, flax with the biased one (a factor n / (n - 1) with
+n = B * S * k, i.e. below 1e-4 here). Train/eval mode: `model.train()` / `model.eval()`.
+"""
+
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from sphere_jax.geometry import pointops
+
+# PyTorch's `kaiming_normal_` (fan_in, gain sqrt(2), untruncated), which the reference's
+# SharedMLP applies to every convolution; flax's `kaiming_normal` would truncate.
+kaiming_normal = nnx.initializers.variance_scaling(2.0, "fan_in", "normal")
+
+
+class ConvBNReLU(nnx.Module):
+  """A stack of pointwise (1x1 conv) layers, each Dense (no bias) -> BatchNorm -> ReLU."""
+
+  def __init__(self, in_features: int, widths: Sequence[int], *, rngs: nnx.Rngs):
+    dims = (in_features, *widths)
+    self.dense = nnx.List(
+      [
+        nnx.Linear(a, b, use_bias=False, kernel_init=kaiming_normal, rngs=rngs)
+        for a, b in zip(dims[:-1], dims[1:])
+      ]
+    )
+    self.norm = nnx.List(
+      [
+        nnx.BatchNorm(b, momentum=0.9, epsilon=1e-5, use_fast_variance=False, rngs=rngs)
+        for b in widths
+      ]
+    )
+
+  def __call__(self, x: jax.Array) -> jax.Array:
+    """x: (..., in_features) -> (..., widths[-1]); BatchNorm reduces over all leading axes."""
+    for dense, norm in zip(self.dense, self.norm):
+      x = jax.nn.relu(norm(dense(x)))
+    return x
+
+
+class SetAbstractionMSG(nnx.Module):
+  """Multi-scale set abstraction: FPS centres, ball-query groups per radius, MLP, max-pool."""
+
+  def __init__(
+    self,
+    in_features: int,
+    *,
+    npoint: int,
+    radii: Sequence[float],
+    nsamples: Sequence[int],
+    mlp: Sequence[int],
+    use_xyz: bool,
+    fps_skip_sq_norm: float | None,
+    rngs: nnx.Rngs,
+  ):
+    if len(radii) != len(nsamples):
+      raise ValueError(f"pointnet2: radii {radii} and nsamples {nsamples} differ in length")
+    self.npoint = npoint
+    self.radii = tuple(float(r) for r in radii)
+    self.nsamples = tuple(int(k) for k in nsamples)
+    self.use_xyz = use_xyz
+    self.fps_skip_sq_norm = fps_skip_sq_norm
+    c_in = in_features + (3 if use_xyz else 0)
+    self.scales = nnx.List([ConvBNReLU(c_in, mlp, rngs=rngs) for _ in radii])
+    self.out_features = mlp[-1] * len(radii)
+
+  def __call__(self, xyz: jax.Array, features: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """xyz: (B, N, 3), features: (B, N, C) -> centres (B, npoint, 3), (B, npoint, out)."""
+    sample = jax.vmap(
+      lambda p: pointops.farthest_point_sample(p, self.npoint, skip_sq_norm=self.fps_skip_sq_norm)
+    )
+    centres = jnp.take_along_axis(xyz, sample(xyz)[..., None], axis=1)  # (B, S, 3)
+    # One distance matrix per level, shared by both radii (the centres are the same).
+    sq_dists = jax.vmap(pointops.pairwise_sq_dists)(centres, xyz)  # (B, S, N)
+    pooled = []
+    for radius, k, mlp in zip(self.radii, self.nsamples, self.scales):
+      idx = jax.vmap(lambda d, r=radius, k=k: pointops.ball_query_from_sq_dists(d, r, k))(sq_dists)
+      grouped = jax.vmap(pointops.group)(features, idx)  # (B, S, k, C)
+      if self.use_xyz:
+        # Reference QueryAndGroup order: [relative xyz, features]; offsets not divided by r.
+        offsets = jax.vmap(pointops.group)(xyz, idx) - centres[:, :, None, :]
+        grouped = jnp.concatenate([offsets, grouped], axis=-1)
+      # Ball-query padding repeats the first hit, so a plain max is the neighbourhood max.
+      pooled.append(jnp.max(mlp(grouped), axis=2))
+    return centres, jnp.concatenate(pooled, axis=-1)
+
+
+class FeaturePropagation(nnx.Module):
+  """3-NN inverse-distance interpolation to the finer level, concat the skip, then the MLP."""
+
+  def __init__(self, in_features: int, widths: Sequence[int], *, rngs: nnx.Rngs):
+    self.mlp = ConvBNReLU(in_features, widths, rngs=rngs)
+
+  def __call__(
+    self, fine_xyz: jax.Array, coarse_xyz: jax.Array, skip: jax.Array, coarse: jax.Array
+  ) -> jax.Array:
+    """fine (B, U, 3), coarse (B, K, 3), skip (B, U, Cs), coarse feats (B, K, Cc) -> (B, U, out)."""
+    interpolated = jax.vmap(pointops.three_nn_interpolate)(coarse_xyz, coarse, fine_xyz)
+    # Reference order: [interpolated, skip].
+    return self.mlp(jnp.concatenate([interpolated, skip], axis=-1))
+
+
+class PointNet2MSG(nnx.Module):
+  """PointNet++ MSG with per-point output features (VI-Net's layout).
+
+  Attributes:
+    out_features: width of the per-point output, fp_mlps[0][-1].
+  """
+
+  def __init__(
+    self,
+    in_features: int,
+    *,
+    use_xyz: bool,
+    npoints: Sequence[int] = (512, 256, 128, 64),
+    radii: Sequence[Sequence[float]] = ((0.01, 0.02), (0.02, 0.04), (0.04, 0.08), (0.08, 0.16)),
+    nsamples: Sequence[int] = (16, 32),
+    sa_mlps: Sequence[Sequence[int]] = ((16, 16, 32), (32, 32, 64), (64, 64, 128), (128, 128, 256)),
+    fp_mlps: Sequence[Sequence[int]] = ((256, 256), (256, 256), (256, 256), (512, 512)),
+    fps_skip_sq_norm: float | None = pointops.FPS_SKIP_SQ_NORM,
+    rngs: nnx.Rngs,
+  ):
+    """Builds the network.
+
+    Args:
+      in_features: per-point input feature width (RGB: 3; VI-Net's t/s net: 6 = xyz + rgb).
+      use_xyz: concatenate neighbour-minus-centre offsets to the grouped features.
+      npoints: centres per SA level (FPS), non-increasing.
+      radii: ball-query radii per SA level, one per scale (in the units of `xyz`).
+      nsamples: neighbours per scale, shared by all levels.
+      sa_mlps: MLP widths per SA level (the same for each scale).
+      fp_mlps: MLP widths per FP level, FP1 (to the input points) first.
+      fps_skip_sq_norm: FPS never picks points with squared norm <= this (the CUDA kernel's
+        1e-3, in the units of `xyz`); None disables it. See `pointops.farthest_point_sample`.
+      rngs: parameter initialisation.
+    """
+    levels = len(npoints)
+    if not (len(radii) == len(sa_mlps) == len(fp_mlps) == levels) or levels == 0:
+      raise ValueError(
+        "PointNet2MSG: npoints, radii, sa_mlps and fp_mlps need one entry per level; got "
+        f"{len(npoints)}, {len(radii)}, {len(sa_mlps)}, {len(fp_mlps)}"
+      )
+    if any(a < b for a, b in zip(npoints[:-1], npoints[1:])):
+      raise ValueError(f"PointNet2MSG: npoints must not increase, got {tuple(npoints)}")
+    if in_features < 0 or in_features + 3 * use_xyz == 0:
+      raise ValueError(
+        f"PointNet2MSG: in_features={in_features}, use_xyz={use_xyz} leaves no input feature"
+      )
+    self.in_features = in_features
+    self.npoints = tuple(npoints)
+    widths = [in_features]  # per-point feature width at each level, input first
+    sa = []
+    for npoint, level_radii, mlp in zip(npoints, radii, sa_mlps):
+      sa.append(
+        SetAbstractionMSG(
+          widths[-1],
+          npoint=npoint,
+          radii=level_radii,
+          nsamples=nsamples,
+          mlp=mlp,
+          use_xyz=use_xyz,
+          fps_skip_sq_norm=fps_skip_sq_norm,
+          rngs=rngs,
+        )
+      )
+      widths.append(sa[-1].out_features)
+    self.sa = nnx.List(sa)
+    # FP_i maps level i+1 onto level i; its coarse input is SA4's output for the deepest
+    # level and FP_{i+1}'s output otherwise.
+    fp = []
+    for i, mlp in enumerate(fp_mlps):
+      coarse = widths[i + 1] if i == levels - 1 else fp_mlps[i + 1][-1]
+      fp.append(FeaturePropagation(coarse + widths[i], mlp, rngs=rngs))
+    self.fp = nnx.List(fp)
+    self.out_features = fp_mlps[0][-1]
+
+  def __call__(self, xyz: jax.Array, features: jax.Array) -> jax.Array:
+    """Per-point features.
+
+    Args:
+      xyz: (B, N, 3) point coordinates, N >= npoints[0].
+      features: (B, N, in_features) per-point input features.
+
+    Returns:
+      (B, N, out_features) per-point features.
+    """
+    if xyz.ndim != 3 or xyz.shape[-1] != 3:
+      raise ValueError(f"PointNet2MSG: `xyz` must be (B, N, 3), got {xyz.shape}")
+    if features.shape != (*xyz.shape[:2], self.in_features):
+      raise ValueError(
+        f"PointNet2MSG: `features` must be {(*xyz.shape[:2], self.in_features)}, got "
+        f"{features.shape}"
+      )
+    if xyz.shape[1] < self.npoints[0]:
+      raise ValueError(f"PointNet2MSG: N={xyz.shape[1]} points < npoints[0]={self.npoints[0]}")
+    level_xyz, level_feats = [xyz], [features]
+    for sa in self.sa:
+      centres, feats = sa(level_xyz[-1], level_feats[-1])
+      level_xyz.append(centres)
+      level_feats.append(feats)
+    coarse = level_feats[-1]
+    for i in reversed(range(len(self.fp))):
+      coarse = self.fp[i](level_xyz[i], level_xyz[i + 1], level_feats[i], coarse)
+    return coarse

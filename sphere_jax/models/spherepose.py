@@ -1,0 +1,183 @@
+"""SpherePose: SO(3)-invariant point features -> sphere -> spherical attention -> NOCS.
+
+`SpherePose` is the rotation network (paper §3, Fig. 2):
+  point features [RGB 3, DINOv2 384, radius 1, ColorPointNet++ 256] -> Dense(C) + GELU
+  -> project onto the spherical grid (each cell takes its largest-radius point, paper §3.2)
+  -> spherical Transformer encoder (L layers) -> NOCS head Dense(C) + GELU + Dense(3)
+  -> L2-normalised NOCS vectors O (M, 3), one per anchor; the target is O_gt = R^T A.
+`PoseModel` pairs it with the translation/size network. Every ablation of the paper is a
+config field (`sphere_jax/config.py`).
+
+Modules take batched arrays (BatchNorm needs the batch); the per-example geometry inside is
+vmapped.
+"""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+from flax import nnx
+
+from sphere_jax.geometry import grids, projection
+from sphere_jax.models import image_features
+from sphere_jax.models.encoder import SphericalEncoder
+from sphere_jax.models.pointnet2 import PointNet2MSG
+from sphere_jax.models.tsnet import TSNet
+
+# The parameters that training leaves alone: the frozen DINOv2 backbone (paper §3.1).
+FROZEN = nnx.All(nnx.Param, nnx.PathContains("dinov2"))
+TRAINABLE = nnx.All(nnx.Param, nnx.Not(nnx.PathContains("dinov2")))
+
+_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+
+
+@functools.cache
+def grid_for(name: str, nside: int, nest: bool, equirect_shape: tuple, fibonacci_cells: int):
+  """The spherical grid of a config (cached: its anchors are a NumPy constant)."""
+  return grids.get(
+    name,
+    nside=nside,
+    nest=nest,
+    equirect_shape=equirect_shape,
+    fibonacci_cells=fibonacci_cells,
+  )
+
+
+def model_grid(cfg: ml_collections.ConfigDict) -> grids.SphericalGrid:
+  return grid_for(cfg.grid, cfg.nside, cfg.nest, tuple(cfg.equirect_shape), cfg.fibonacci_cells)
+
+
+def _safe_normalize(x: jax.Array, eps: float = 1e-12) -> jax.Array:
+  """x / ||x|| along the last axis; finite value and gradient at x = 0 (double where)."""
+  sq = jnp.sum(x * x, axis=-1, keepdims=True)
+  ok = sq > eps
+  norm = jnp.sqrt(jnp.where(ok, sq, 1.0))
+  return jnp.where(ok, x / norm, 0.0)
+
+
+class SpherePose(nnx.Module):
+  """The rotation network: normalised points -> per-anchor unit NOCS vectors."""
+
+  def __init__(self, cfg: ml_collections.ConfigDict, *, rngs: nnx.Rngs):
+    self.grid_key = (cfg.grid, cfg.nside, cfg.nest, tuple(cfg.equirect_shape), cfg.fibonacci_cells)
+    self.num_cells = grid_for(*self.grid_key).num_cells
+    self.max_radius = float(cfg.max_radius)
+    self.use_rgb = bool(cfg.use_rgb)
+    self.use_radius = bool(cfg.use_radius)
+    self.crop_size = int(cfg.crop_size)
+    dtype = _DTYPES[cfg.dtype]
+
+    in_dim = 3 * self.use_rgb + self.use_radius
+    # Image features: DINOv2 (frozen, held under the name `dinov2` so FROZEN finds it),
+    # a trainable ResNet18 (the paper's ablation), or none.
+    backbone, image_dim = image_features.build_image_backbone(cfg.image_features, cfg, rngs=rngs)
+    self.image_name = cfg.image_features
+    if cfg.image_features == "dinov2":
+      self.dinov2 = backbone
+    elif backbone is not None:
+      self.image_backbone = backbone
+    in_dim += image_dim
+
+    # Point backbone: ColorPointNet++ (RGB in, no xyz in any feature: SO(3)-invariant),
+    # PointNet++ (the ablation: relative xyz concatenated), or none.
+    if cfg.point_backbone not in ("colorpointnet2", "pointnet2", "none"):
+      raise ValueError(
+        f"config.model.point_backbone={cfg.point_backbone!r}: "
+        "choose one of colorpointnet2, pointnet2, none"
+      )
+    self.point_backbone = None
+    if cfg.point_backbone != "none":
+      p = cfg.pointnet2
+      self.point_backbone = PointNet2MSG(
+        3,
+        use_xyz=cfg.point_backbone == "pointnet2",
+        npoints=tuple(p.npoints),
+        radii=tuple(tuple(r) for r in p.radii),
+        nsamples=tuple(p.nsamples),
+        sa_mlps=tuple(tuple(m) for m in p.sa_mlps),
+        fp_mlps=tuple(tuple(m) for m in p.fp_mlps),
+        rngs=rngs,
+      )
+      in_dim += p.fp_mlps[0][-1]
+    if in_dim == 0:
+      raise ValueError("config.model: every point feature is switched off (rgb, radius, ...)")
+
+    c = cfg.width
+    self.fuse = nnx.Linear(in_dim, c, dtype=dtype, rngs=rngs)
+    self.encoder = SphericalEncoder(
+      self.num_cells,
+      c,
+      cfg.num_layers,
+      cfg.num_heads,
+      cfg.mlp_ratio,
+      attention_name=cfg.attention,
+      attention_chunk=cfg.attention_chunk,
+      attention_implementation=cfg.attention_implementation,
+      dtype=dtype,
+      rngs=rngs,
+    )
+    self.head_hidden = nnx.Linear(c, c, dtype=dtype, rngs=rngs)
+    self.head_out = nnx.Linear(c, 3, dtype=dtype, rngs=rngs)
+
+  @property
+  def grid(self) -> grids.SphericalGrid:
+    return grid_for(*self.grid_key)
+
+  @property
+  def anchors(self) -> jax.Array:
+    """(M, 3) unit anchor directions A."""
+    return jnp.asarray(self.grid.anchors)
+
+  def point_features(self, points, rgb, pixel_index, image) -> jax.Array:
+    """The fused per-point features (B, N, C) before projection.
+
+    Args:
+      points: (B, N, 3) normalised points (p - t) / ||s||.
+      rgb: (B, N, 3) colours in [0, 1].
+      pixel_index: (B, N) int32 flat pixel index in the S x S crop.
+      image: (B, S, S, 3) uint8 crop.
+    """
+    feats = []
+    if self.use_rgb:
+      feats.append(rgb)
+    if self.image_name != "none":
+      backbone = self.dinov2 if self.image_name == "dinov2" else self.image_backbone
+      tokens = backbone(image)  # (B, h, w, D)
+      sample = functools.partial(image_features.point_image_features, crop_size=self.crop_size)
+      feats.append(jax.vmap(sample)(tokens, pixel_index).astype(points.dtype))
+    if self.use_radius:
+      feats.append(jnp.linalg.norm(points, axis=-1, keepdims=True))
+    if self.point_backbone is not None:
+      feats.append(self.point_backbone(points, rgb))
+    return jax.nn.gelu(self.fuse(jnp.concatenate(feats, axis=-1)))
+
+  def __call__(self, points, rgb, pixel_index, image) -> jax.Array:
+    """Returns the predicted unit NOCS vectors O: (B, M, 3). Arguments as `point_features`."""
+    feats = self.point_features(points, rgb, pixel_index, image)
+    cell_ids = jax.vmap(self.grid.cell_of)(points)
+    project = functools.partial(
+      projection.project_to_cells, num_cells=self.num_cells, max_radius=self.max_radius
+    )
+    cells, _ = jax.vmap(project)(points, feats, cell_ids)
+    x = self.encoder(cells)
+    nocs = self.head_out(jax.nn.gelu(self.head_hidden(x)))
+    return _safe_normalize(nocs.astype(jnp.float32))
+
+
+class PoseModel(nnx.Module):
+  """The whole estimator: the rotation network and the translation/size network."""
+
+  def __init__(self, cfg: ml_collections.ConfigDict, *, rngs: nnx.Rngs):
+    self.rotation = SpherePose(cfg, rngs=rngs)
+    self.ts = TSNet(
+      cfg.num_classes,
+      radii=tuple(tuple(r) for r in cfg.tsnet.radii),
+      dropout=cfg.tsnet.dropout,
+      rngs=rngs,
+    )
+
+
+def count_params(module: nnx.Module, which=nnx.Param) -> int:
+  """Number of parameters (BatchNorm running statistics excluded)."""
+  return sum(x.size for x in jax.tree.leaves(nnx.state(module, which)))

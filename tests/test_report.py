@@ -1,0 +1,90 @@
+"""Tests for sphere_jax.eval.report: tables carry the numbers, PNGs are valid, NOCS errors."""
+
+import json
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from sphere_jax.eval import nocs_metrics as nm
+from sphere_jax.eval import report
+
+CLASSES = nm.PROTOCOLS["nocs"].class_names
+
+
+def _result(cid, gt_t, pred_t, score=0.9):
+  rt = lambda t: np.array([[0.1, 0, 0, t[0]], [0, 0.1, 0, t[1]], [0, 0, 0.1, t[2]], [0, 0, 0, 1]])
+  return {
+    "gt_class_ids": np.array([cid]),
+    "gt_RTs": rt(gt_t)[None],
+    "gt_scales": np.ones((1, 3)),
+    "gt_handle_visibility": np.ones(1),
+    "pred_class_ids": np.array([cid]),
+    "pred_RTs": rt(pred_t)[None],
+    "pred_scales": np.ones((1, 3)),
+    "pred_scores": np.array([score]),
+  }
+
+
+@pytest.fixture(scope="module")
+def metrics():
+  # One exact prediction per class, plus a laptop 3 cm off: laptop 5deg2cm = 0, 5deg5cm = 50.
+  results = [_result(c, (0.1 * c, 0, 1.0), (0.1 * c, 0, 1.0)) for c in range(1, 7)]
+  results.append(_result(5, (0.0, 0.2, 1.0), (0.03, 0.2, 1.0), score=0.5))
+  return nm.compute_metrics(results, CLASSES, nm.PROTOCOLS["nocs"].symmetric_names)
+
+
+def test_paper_table_contains_numbers(metrics):
+  h = metrics.headline()
+  assert h["5deg2cm"]["laptop"] == 50.0 and h["5deg5cm"]["laptop"] == 100.0
+  table = report.paper_table({"ours": metrics, **report.PUBLISHED["real275"]})
+  lines = table.splitlines()
+  assert lines[0] == "| Method | " + " | ".join(report.PAPER_COLUMNS) + " |"
+  ours = lines[2].split(" | ")
+  assert ours[0] == "| ours" and ours[4] == f"{h['5deg2cm']['mean']:.1f}"  # 550 / 6 = 91.7
+  assert ours[4] == "91.7" and ours[5] == "100.0"
+  assert "| SpherePose (paper) | - | 84.0 | 79.0 | 58.2 | 67.4 | 76.2 | 88.2 |" in table
+
+
+def test_category_table_rows(metrics):
+  table = report.category_table(metrics)
+  rows = {line.split(" | ")[0].lstrip("| "): line for line in table.splitlines()[2:]}
+  assert set(rows) == set(CLASSES) | {"mean"}
+  assert rows["laptop"].split(" | ")[4] == "50.0"  # columns: IoU25 IoU50 IoU75 5deg2cm ...
+  assert "IoU50_corrected" in table.splitlines()[0]
+
+
+def _is_png(path):
+  with open(path, "rb") as f:
+    head = f.read(8)
+  image = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+  return head == b"\x89PNG\r\n\x1a\n" and image is not None and image.shape[0] > 100
+
+
+def test_write_report_files(metrics, tmp_path, capsys):
+  errs = report.NocsErrors(np.array([4.0, 6.0]), np.array([3.0, 5.0]))
+  files = report.write_report(
+    metrics, str(tmp_path), name="run1", baselines=report.PUBLISHED["real275"], nocs_error=errs
+  )
+  assert _is_png(files.curves)
+  with open(files.metrics_json) as f:
+    js = json.load(f)
+  assert js["metrics"]["5deg2cm"]["laptop"] == 50.0
+  assert len(js["curves"]["iou"]["ap"]["mean"]) == 101
+  assert "| run1 |" in open(files.table).read() and "| mug |" in open(files.category_table).read()
+  assert "| run1 | 5.00 | 4.00 |" in open(files.nocs_errors).read()
+  assert "| run1 |" in capsys.readouterr().out
+
+
+def test_nocs_errors_hand_computed():
+  # Instance 0: unit x vs unit y (90 deg, distance sqrt 2); instance 1: exact and a masked miss.
+  pred = np.array([[[1.0, 0, 0], [0, 0, 1.0]], [[0, 0, 1.0], [1.0, 0, 0]]])
+  gt = np.array([[[0, 1.0, 0], [0, 0, 1.0]], [[0, 0, 1.0], [-1.0, 0, 0]]])
+  e = report.nocs_errors(pred, gt, mask=np.array([[True, True], [True, False]]))
+  np.testing.assert_allclose(e.angle_deg, [45.0, 0.0], atol=1e-12)
+  np.testing.assert_allclose(e.distance_cm, [50 * math.sqrt(2), 0.0], atol=1e-12)
+  assert e.mean() == pytest.approx((22.5, 25 * math.sqrt(2)))
+  with pytest.raises(ValueError, match="origin"):
+    report.nocs_errors(np.zeros((1, 1, 3)), np.ones((1, 1, 3)))
+  assert "| DPDN (paper) | 16.62 | 10.50 |" in report.nocs_error_table(report.PUBLISHED_NOCS_ERRORS)
