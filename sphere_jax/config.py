@@ -50,10 +50,12 @@ def model_config() -> ml_collections.ConfigDict:
   m.dinov2.num_heads = 6
   m.crop_size = 224
 
-  # PointNet++ MSG (DESIGN §2). Radii in normalised units for the rotation branch.
+  # PointNet++ MSG (DESIGN §2). The rotation branch sees points divided by the box diagonal
+  # (objects of ~0.2 m diagonal grow ~5x), so VI-Net's metric radii (0.01..0.16 m, kept for
+  # the t/s net below) are scaled by 5 into normalised units. The paper does not give them.
   m.pointnet2 = ml_collections.ConfigDict()
   m.pointnet2.npoints = (512, 256, 128, 64)
-  m.pointnet2.radii = ((0.01, 0.02), (0.02, 0.04), (0.04, 0.08), (0.08, 0.16))
+  m.pointnet2.radii = ((0.05, 0.1), (0.1, 0.2), (0.2, 0.4), (0.4, 0.8))
   m.pointnet2.nsamples = (16, 32)
   m.pointnet2.sa_mlps = ((16, 16, 32), (32, 32, 64), (64, 64, 128), (128, 128, 256))
   m.pointnet2.fp_mlps = ((256, 256), (256, 256), (256, 256), (512, 512))  # FP1..FP4

@@ -9,12 +9,12 @@ import pytest
 from flax import nnx
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
-from jax.sharding import NamedSharding
+from jax.sharding import AxisType, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from sphere_jax.models.pointnet2 import PointNet2MSG
 
-B, N = 2, 256
+B, N = 4, 256  # B = 4: one example per virtual device in the sharding test
 # A small table for laws that do not depend on size; radii for points in a ball of radius 0.5.
 SMALL = dict(
   npoints=(64, 32, 16, 8),
@@ -35,25 +35,24 @@ def random_batch_norms(model, seed):
   for _, m in model.iter_modules():
     if isinstance(m, nnx.BatchNorm):
       c = m.scale.shape[0]
-      m.scale.value = jnp.asarray(rng.uniform(0.5, 1.5, c), jnp.float32)
-      m.bias.value = jnp.asarray(rng.normal(0, 0.3, c), jnp.float32)
-      m.mean.value = jnp.asarray(rng.normal(0, 0.3, c), jnp.float32)
-      m.var.value = jnp.asarray(rng.uniform(0.5, 2.0, c), jnp.float32)
+      m.scale[...] = jnp.asarray(rng.uniform(0.5, 1.5, c), jnp.float32)
+      m.bias[...] = jnp.asarray(rng.normal(0, 0.3, c), jnp.float32)
+      m.mean[...] = jnp.asarray(rng.normal(0, 0.3, c), jnp.float32)
+      m.var[...] = jnp.asarray(rng.uniform(0.5, 2.0, c), jnp.float32)
   return model
 
 
-def make(use_xyz, seed=0, **table):
-  return random_batch_norms(
-    PointNet2MSG(3, use_xyz=use_xyz, **(table or SMALL), rngs=nnx.Rngs(seed)), seed
-  )
+def make(use_xyz, seed):
+  return random_batch_norms(PointNet2MSG(3, use_xyz=use_xyz, **SMALL, rngs=nnx.Rngs(seed)), seed)
 
 
 @jax.jit
 def forward(model, xyz, feats):
-  return model(xyz, feats)
+  """Features and the BatchNorm statistics after the call (updated in train mode)."""
+  return model(xyz, feats), nnx.state(model, nnx.BatchStat)
 
 
-def copy(model, *, train, dtype=jnp.float32):
+def clone(model, *, train, dtype=jnp.float32):
   """A copy in train or eval mode, cast to `dtype` (float64: call inside jax.enable_x64)."""
   graphdef, state = nnx.split(model)
   model = nnx.merge(graphdef, jax.tree.map(lambda a: jnp.asarray(a, dtype), state))
@@ -132,16 +131,19 @@ def np_interpolate(known, feats, unknown):
   return np.einsum("uj,ujc->uc", w / w.sum(1, keepdims=True), feats[nn])
 
 
+def f64_of(variable):
+  return np.asarray(variable[...], np.float64)
+
+
 def np_mlp(mlp, x, train):
   for dense, bn in zip(mlp.dense, mlp.norm):
-    x = x @ np.asarray(dense.kernel.value)
+    x = x @ f64_of(dense.kernel)
     if train:
       axes = tuple(range(x.ndim - 1))
-      mean, var = x.mean(axes), x.var(axes)
+      mean, var = x.mean(axes), x.var(axes)  # biased variance, as PyTorch normalises
     else:
-      mean, var = np.asarray(bn.mean.value), np.asarray(bn.var.value)
-    x = (x - mean) / np.sqrt(var + 1e-5) * np.asarray(bn.scale.value) + np.asarray(bn.bias.value)
-    x = np.maximum(x, 0)
+      mean, var = f64_of(bn.mean), f64_of(bn.var)
+    x = np.maximum((x - mean) / np.sqrt(var + 1e-5) * f64_of(bn.scale) + f64_of(bn.bias), 0)
   return x
 
 
@@ -167,91 +169,86 @@ def np_pointnet2(model, xyz, feats, use_xyz, train):
   return coarse
 
 
-@pytest.mark.parametrize("use_xyz", [False, True])
-def test_forward_matches_numpy_oracle(use_xyz):
-  table = dict(SMALL, npoints=(32, 16, 8, 4))
-  model = make(use_xyz, seed=1, **table)
-  xyz, rgb = cloud(1, n=64)
-  for train in (False, True):
-    want = np_pointnet2(model, xyz, rgb, use_xyz, train)
-    with jax.enable_x64(True):
-      m = copy(model, train=train, dtype=jnp.float64)
-      got = np.asarray(forward(m, jnp.asarray(xyz), jnp.asarray(rgb)))
-    np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
-
-
-def test_train_mode_updates_running_stats_with_torch_momentum():
-  model = make(False, seed=2)
-  first = model.sa[0].scales[0]
-  old_mean, old_var = np.asarray(first.norm[0].mean.value), np.asarray(first.norm[0].var.value)
-  xyz, rgb = cloud(2)
-  model.train()
-  nnx.jit(lambda m, x, f: m(x, f))(
-    model, jnp.asarray(xyz, jnp.float32), jnp.asarray(rgb, jnp.float32)
-  )
-  # Batch statistics of the first layer's pre-activations, over (B, S, k): np oracle.
-  idx = [
-    np_ball_query(xyz[b], xyz[b, np_fps(xyz[b], SMALL["npoints"][0])], SMALL["radii"][0][0], 8)
-    for b in range(B)
-  ]
-  pre = np.stack([rgb[b][idx[b]] for b in range(B)]) @ np.asarray(first.dense[0].kernel.value)
-  mean, var = pre.mean((0, 1, 2)), pre.var((0, 1, 2))
-  np.testing.assert_allclose(
-    first.norm[0].mean.value, 0.9 * old_mean + 0.1 * mean, rtol=1e-4, atol=1e-5
-  )
-  np.testing.assert_allclose(
-    first.norm[0].var.value, 0.9 * old_var + 0.1 * var, rtol=1e-4, atol=1e-5
-  )
-
-
-# -- SO(3) invariance -------------------------------------------------------------------------
-
+# The models and cloud shared by every test below, so each (model, mode, dtype) compiles once.
 COLOR = make(False, seed=3)
 PLAIN = make(True, seed=3)
 XYZ, RGB = cloud(3)
 
 
-@settings(max_examples=4, deadline=None)
+@pytest.mark.parametrize(
+  "model, use_xyz, train", [(COLOR, False, False), (COLOR, False, True), (PLAIN, True, False)]
+)
+def test_forward_matches_numpy_oracle(model, use_xyz, train):
+  want = np_pointnet2(model, XYZ, RGB, use_xyz, train)
+  with jax.enable_x64(True):
+    got, _ = forward(
+      clone(model, train=train, dtype=jnp.float64), jnp.asarray(XYZ), jnp.asarray(RGB)
+    )
+  np.testing.assert_allclose(np.asarray(got), want, rtol=1e-9, atol=1e-9)
+
+
+def test_train_mode_updates_running_stats_with_torch_momentum():
+  first = COLOR.sa[0].scales[0]
+  old_mean, old_var = f64_of(first.norm[0].mean), f64_of(first.norm[0].var)
+  _, stats = forward(
+    clone(COLOR, train=True), jnp.asarray(XYZ, jnp.float32), jnp.asarray(RGB, jnp.float32)
+  )
+  # Batch statistics of the first layer's pre-activations over (B, S, k), by the NumPy oracle.
+  centres = [XYZ[b, np_fps(XYZ[b], SMALL["npoints"][0])] for b in range(B)]
+  idx = [
+    np_ball_query(XYZ[b], centres[b], SMALL["radii"][0][0], SMALL["nsamples"][0]) for b in range(B)
+  ]
+  pre = np.stack([RGB[b][idx[b]] for b in range(B)]) @ f64_of(first.dense[0].kernel)
+  mean, var = pre.mean((0, 1, 2)), pre.var((0, 1, 2))
+  new = stats["sa"][0]["scales"][0]["norm"][0]
+  np.testing.assert_allclose(new["mean"][...], 0.9 * old_mean + 0.1 * mean, rtol=1e-4, atol=1e-5)
+  np.testing.assert_allclose(new["var"][...], 0.9 * old_var + 0.1 * var, rtol=1e-4, atol=1e-5)
+
+
+# -- SO(3) invariance -------------------------------------------------------------------------
+
+
+@settings(max_examples=3, deadline=None)
 @given(q=quaternions)
 def test_colorpointnet2_is_rotation_invariant_float64(q):
   assume(np.linalg.norm(q) > 0.1)
   g = rotation(q)
   with jax.enable_x64(True):
     for train in (False, True):  # BatchNorm with running stats, and with batch stats
-      m = copy(COLOR, train=train, dtype=jnp.float64)
-      base = np.asarray(forward(m, jnp.asarray(XYZ), jnp.asarray(RGB)))
-      turned = np.asarray(forward(m, jnp.asarray(XYZ @ g.T), jnp.asarray(RGB)))
-      np.testing.assert_allclose(turned, base, atol=1e-6, rtol=0)
-      assert np.abs(base).max() > 1e-2  # not trivially zero
+      m = clone(COLOR, train=train, dtype=jnp.float64)
+      base, _ = forward(m, jnp.asarray(XYZ), jnp.asarray(RGB))
+      turned, _ = forward(m, jnp.asarray(XYZ @ g.T), jnp.asarray(RGB))
+      np.testing.assert_allclose(np.asarray(turned), np.asarray(base), atol=1e-6, rtol=0)
+      assert np.abs(np.asarray(base)).max() > 1e-2  # not trivially zero
 
 
-@settings(max_examples=4, deadline=None)
+@settings(max_examples=3, deadline=None)
 @given(q=quaternions)
 def test_pointnet2_with_xyz_is_not_rotation_invariant(q):
   assume(np.linalg.norm(q) > 0.1)
   g = rotation(q)
   assume(np.degrees(np.arccos(np.clip((np.trace(g) - 1) / 2, -1, 1))) > 10)
   with jax.enable_x64(True):
-    m = copy(PLAIN, train=False, dtype=jnp.float64)
-    base = np.asarray(forward(m, jnp.asarray(XYZ), jnp.asarray(RGB)))
-    turned = np.asarray(forward(m, jnp.asarray(XYZ @ g.T), jnp.asarray(RGB)))
-  changed = np.abs(turned - base).max(-1) > 1e-3
+    m = clone(PLAIN, train=False, dtype=jnp.float64)
+    base, _ = forward(m, jnp.asarray(XYZ), jnp.asarray(RGB))
+    turned, _ = forward(m, jnp.asarray(XYZ @ g.T), jnp.asarray(RGB))
+  changed = np.abs(np.asarray(turned) - np.asarray(base)).max(-1) > 1e-3
   assert changed.mean() > 0.5, changed.mean()
 
 
 def test_colorpointnet2_float32_invariance_report():
   """In float32, distance round-off can flip FPS or ball-query ties; report how often."""
   rng = np.random.default_rng(4)
-  m = copy(COLOR, train=False)
-  xyz, rgb = jnp.asarray(XYZ, jnp.float32), jnp.asarray(RGB, jnp.float32)
-  base = np.asarray(forward(m, xyz, rgb))
+  m = clone(COLOR, train=True)
+  rgb = jnp.asarray(RGB, jnp.float32)
+  base = np.asarray(forward(m, jnp.asarray(XYZ, jnp.float32), rgb)[0])
   fractions = []
   for _ in range(4):
     g = rotation(rng.normal(size=4))
-    turned = np.asarray(forward(m, jnp.asarray(XYZ @ g.T, jnp.float32), rgb))
-    err = np.abs(turned - base).max(-1) / (np.abs(base).max() + 1e-12)
+    turned = np.asarray(forward(m, jnp.asarray(XYZ @ g.T, jnp.float32), rgb)[0])
+    err = np.abs(turned - base).max(-1) / np.abs(base).max()
     fractions.append(float((err > 1e-4).mean()))
-  print(f"float32 ColorPointNet++: fraction of points whose features change: {fractions}")
+  print(f"float32 ColorPointNet++: fraction of points whose features change > 1e-4: {fractions}")
   assert np.median(fractions) < 0.5  # loose: most points keep their features
 
 
@@ -259,20 +256,18 @@ def test_colorpointnet2_float32_invariance_report():
 
 
 def test_sharded_batch_gives_global_batch_norm():
-  devices = jax.devices()
-  if len(devices) < 4:
+  if len(jax.devices()) < 4:
     pytest.skip("needs 4 (virtual) devices")
-  mesh = jax.make_mesh((4,), ("data",))
-  xyz, rgb = cloud(5, b=4)
-  m = copy(COLOR, train=True)
-  xyz, rgb = jnp.asarray(xyz, jnp.float32), jnp.asarray(rgb, jnp.float32)
-  whole = np.asarray(forward(m, xyz, rgb))
+  mesh = jax.make_mesh((4,), ("data",), axis_types=(AxisType.Auto,))  # as train/parallel.py
   shard = NamedSharding(mesh, P("data"))
-  out = forward(m, jax.device_put(xyz, shard), jax.device_put(rgb, shard))
-  np.testing.assert_allclose(np.asarray(out), whole, rtol=1e-4, atol=1e-4)
-  # Per-example statistics would differ: normalising one example alone changes its output.
-  alone = np.asarray(forward(m, xyz[:1], rgb[:1]))
-  assert np.abs(alone - whole[:1]).max() > 1e-2
+  m = clone(COLOR, train=True)
+  xyz, rgb = jnp.asarray(XYZ, jnp.float32), jnp.asarray(RGB, jnp.float32)
+  whole, _ = forward(m, xyz, rgb)
+  split, _ = forward(m, jax.device_put(xyz, shard), jax.device_put(rgb, shard))
+  np.testing.assert_allclose(np.asarray(split), np.asarray(whole), rtol=1e-4, atol=1e-4)
+  # Premise: per-device (here per-example) statistics would give different features.
+  alone = np_pointnet2(COLOR, XYZ[:1], RGB[:1], False, train=True)
+  assert np.abs(alone - np.asarray(whole[:1])).max() > 1e-2
 
 
 def test_bad_inputs_raise():

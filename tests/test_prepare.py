@@ -1,12 +1,11 @@
 """Tests of the label preparation command: it must rebuild the labels a fixture encodes."""
 
-import importlib.util
 import os
 
 import cv2
 import numpy as np
 import pytest
-from test_nocs_format import build_nocs_fixture, run_synthetic_generator
+from test_nocs_format import GENERATOR_MISSING, build_nocs_fixture, run_synthetic_generator
 
 from sphere_jax.data import prepare
 from sphere_jax.data.formats import nocs
@@ -135,10 +134,7 @@ def test_unreadable_image_is_a_named_skip(tmp_path):
   assert len(reasons["no object model size"]) == 2
 
 
-_GENERATOR = importlib.util.find_spec("sphere_jax.data.synthetic.__main__")
-
-
-@pytest.mark.skipif(_GENERATOR is None, reason="synthetic generator not written yet")
+@pytest.mark.skipif(bool(GENERATOR_MISSING), reason=GENERATOR_MISSING)
 def test_prepare_rebuilds_synthetic_labels(tmp_path):
   root = str(tmp_path / "synthetic")
   run_synthetic_generator(root)

@@ -33,13 +33,16 @@ def test_batchnorm_modes_and_gradients():
   )
   rng = np.random.default_rng(1)
   params = jax.tree.map(
-    lambda x: jnp.asarray(rng.normal(size=x.shape) * (2.0 / np.prod(x.shape[:-1])) ** 0.5)
-    if len(x.shape) == 4
-    else jnp.ones(x.shape) + 0.1 * rng.normal(size=x.shape),
+    lambda x: (
+      jnp.asarray(rng.normal(size=x.shape) * (2.0 / np.prod(x.shape[:-1])) ** 0.5)
+      if len(x.shape) == 4
+      else jnp.ones(x.shape) + 0.1 * rng.normal(size=x.shape)
+    ),
     params,
   )
-  rest = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), rest)  # running means (and vars)
-  rest["bn1"]["var"] = nnx.BatchStat(jnp.ones(64))
+  rest = jax.tree_util.tree_map_with_path(  # running statistics: mean 0, var 1
+    lambda path, x: jnp.full(x.shape, float(path[-2].key == "var"), x.dtype), rest
+  )
   model = nnx.merge(graphdef, params, rest)
   images = jnp.asarray(np.random.default_rng(0).normal(size=(2, 32, 32, 3)), jnp.float32)
 
@@ -56,5 +59,5 @@ def test_batchnorm_modes_and_gradients():
   # Evaluation mode uses the running averages: each example is independent of the batch.
   model.eval()
   forward = nnx.jit(lambda m, x: m(x))
-  both, first = forward(model, images), forward(model, images[:1])
-  np.testing.assert_allclose(both[:1], first, rtol=1e-5, atol=1e-5)
+  other = forward(model, jnp.concatenate([images[:1], -images[1:]]))
+  np.testing.assert_allclose(forward(model, images)[:1], other[:1], rtol=1e-5, atol=1e-5)

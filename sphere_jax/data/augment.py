@@ -295,4 +295,3 @@ def augment_train(
     image, rgb = color_jitter(sample.image, sample.rgb, rng, *cfg.color_jitter)
     sample = sample._replace(image=image, rgb=rgb)
   return sample
-

@@ -15,9 +15,11 @@ Training, per process (DESIGN.md §5, jax-notes §8):
 - Determinism: every random draw comes from grain's per-position generator (seeded by `seed` and
   the shard) and batching happens before the worker split, so batch b is the same for any
   `num_workers`.
-- Skips: an instance with 16 or fewer valid pixels is replaced by the next index of the same
-  source (then the next, ...), deterministically; the skips travel with the batch and are added
-  to `skip_counter` in the main process.
+- Skips: an instance with 16 or fewer valid pixels (or one its reader returns as None) is
+  replaced by the next index of the same source (then the next, ...), deterministically; the
+  skip counts travel with the batch and are added to `skip_counter` in the main process.
+- Not here: the rotation branch's normalisation noise (`config.augment.translation`, `.scale`)
+  is drawn by the train step inside jit (see `augment`).
 - Sharding: each process takes a disjoint slice of every source, so a global epoch is split
   across processes; feed each process's batch to `jax.make_array_from_process_local_data`.
 - Checkpointing: `iter(ds)` gives a grain `DatasetIterator`; save its position with
@@ -211,7 +213,9 @@ def make_train_dataset(
   Returns:
     An IterDataset of `types.Batch` of NumPy arrays; `iter()` it for a checkpointable iterator.
   """
-  cfg = augment_lib.AugmentConfig.from_config(augment_cfg or augment_lib.AugmentConfig())
+  cfg = augment_lib.AugmentConfig.from_config(
+    augment_lib.AugmentConfig() if augment_cfg is None else augment_cfg
+  )
   indices = mixed_indices(
     [len(s) for s in sources], weights, seed=seed, shard_index=shard_index, shard_count=shard_count
   )
@@ -243,22 +247,27 @@ class _EvalElement:
 
   def __call__(self, index: int):
     skips = sample_lib.SkipCounter()
+    if index >= len(self.source):  # padding of the last batch
+      return sample_lib.empty_sample(self.num_points, self.crop_size), False, -1, skips.as_array()
+    record = _read(self.source, index)
     sample = None
-    record = _read(self.source, index) if index < len(self.source) else None
-    if index < len(self.source) and record is None:
+    if record is None:
       skips.record("no_record", f"record {index} of {_describe(self.source)}")
-    if record is not None:
+    else:
       try:
         sample = sample_lib.sample_for_test(
           record, self.num_points, self.crop_size, self.seed, index, skips=skips
         )
       except Exception as e:
         raise DataError(f"sampling {record.source!r} (record {index}) failed: {e!r}") from e
-    valid = sample is not None
     if sample is None:
-      sample = sample_lib.empty_sample(self.num_points, self.crop_size)
-    position = index if index < len(self.source) else -1
-    return sample, valid, position, skips.as_array()
+      return (
+        sample_lib.empty_sample(self.num_points, self.crop_size),
+        False,
+        index,
+        skips.as_array(),
+      )
+    return sample, True, index, skips.as_array()
 
 
 def _stack_eval(elements) -> tuple[EvalBatch, np.ndarray]:

@@ -7,8 +7,9 @@ The model bins point directions into M cells and attaches one token to each cell
   * 'equirectangular': uniform bins in polar angle theta in [0, pi] (n_lat rows) and
     azimuth phi in [0, 2 pi) (n_lon columns); the paper uses 28 x 28 = 784 cells. Cell
     i_lat * n_lon + i_lon, anchors at bin centres. theta = pi is clamped into the last row
-    and phi wraps. (VI-Net's own 64 x 64 map rounds to the nearest bin instead; the paper's
-    figure shows bins, so bins it is.)
+    and phi wraps. (VI-Net's own 64 x 64 map rounds angles to the nearest index instead;
+    the paper describes the ablation grid only as even latitude / longitude division, so
+    we take plain bins with centred anchors.)
   * 'super_fibonacci': M = 768 nearly uniform cells from a Fibonacci spiral (see below).
 
 Super-Fibonacci on S^2, the decision. Alexa's Super-Fibonacci spirals (CVPR 2022) sample
@@ -21,11 +22,12 @@ irrational azimuth step - is the spherical Fibonacci lattice that Super-Fibonacc
     z_i = 1 - (2 i + 1) / M,   phi_i = 2 pi frac(i / Phi),   Phi = (1 + sqrt 5) / 2.
 
 The literal alternative, rotating a fixed axis by Alexa's M quaternions (the Hopf map), is
-far less uniform on S^2: measured at M = 768, its closest pair of anchors is 2.5 deg apart
-(lattice: 6.4 deg), its covering radius is 8.3 deg (lattice: 5.6 deg, HEALPix centres:
-5.8 deg), and its largest cell is 3.4x its smallest (lattice: 1.2x, as HEALPix). The paper
-calls the Super-Fibonacci grid "nearly uniform" and places it just below HEALPix, which
-matches the lattice, so the lattice is what we implement. Cells are the Voronoi cells of
+far less uniform on S^2. Measured at M = 768 (cell areas by equal-area quadrature): the
+lattice's closest anchors are 6.4 deg apart, its covering radius is 5.6 deg and its largest
+cell is 1.13x its smallest (HEALPix centres: 6.1 deg, 5.7 deg); rotating +z by the
+quaternions gives 2.5 deg, 8.3 deg and 3.2x, rotating +x 0.1 deg, 10.1 deg and 36x. The
+paper calls the Super-Fibonacci grid "nearly uniform" and places it just below HEALPix,
+which fits the lattice, so the lattice is what we implement. Cells are the Voronoi cells of
 the anchors (a direction goes to its nearest anchor; ties to the lowest index).
 
 Every `cell_of` maps xyz (..., 3) (any length, any float dtype) to int32 (...) cell ids in
@@ -97,7 +99,7 @@ def healpix_grid(nside: int = 8, nest: bool = False) -> SphericalGrid:
   return _healpix_grid(int(nside), bool(nest))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _healpix_grid(nside: int, nest: bool) -> SphericalGrid:
   # Evaluate eagerly even when the model is built inside a jit trace.
   with jax.ensure_compile_time_eval():
@@ -118,7 +120,7 @@ def equirectangular_grid(n_lat: int = 28, n_lon: int = 28) -> SphericalGrid:
   return _equirectangular_grid(_positive_int(n_lat, "n_lat"), _positive_int(n_lon, "n_lon"))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _equirectangular_grid(n_lat: int, n_lon: int) -> SphericalGrid:
   theta = (np.arange(n_lat) + 0.5) * (np.pi / n_lat)
   phi = (np.arange(n_lon) + 0.5) * (2 * np.pi / n_lon)
@@ -127,6 +129,7 @@ def _equirectangular_grid(n_lat: int, n_lon: int) -> SphericalGrid:
     [np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)], axis=-1
   ).reshape(-1, 3)
 
+  @jax.jit
   def cell_of(xyz):
     xyz = _float_xyz(xyz)
     x, y, z = xyz[..., 0], xyz[..., 1], xyz[..., 2]
@@ -164,10 +167,11 @@ def super_fibonacci_grid(num_cells: int = 768) -> SphericalGrid:
   return _super_fibonacci_grid(_positive_int(num_cells, "num_cells"))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _super_fibonacci_grid(num_cells: int) -> SphericalGrid:
   anchors = _frozen(fibonacci_anchors(num_cells))
 
+  @jax.jit  # also when called eagerly, so that the scores below stay fused
   def cell_of(xyz):
     xyz = _float_xyz(xyz)
     a = jnp.asarray(anchors, xyz.dtype)

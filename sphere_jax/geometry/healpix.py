@@ -8,21 +8,23 @@ C++ library that healpy wraps (`vec2pix` -> `loc2pix`, `pix2loc`). It was writte
 algorithm, not copied; healpy is used only as the test oracle.
 
 All functions take `nside` (a power of two in [1, 1024]) and `nest` as static Python values,
-work elementwise over any leading shape, and compose with `jax.jit` / `jax.vmap`. Integer
-math is int32: npix <= 12 * 1024^2 < 2^31 and every intermediate product stays below it.
+work elementwise over any leading shape, and compose with `jax.jit` / `jax.vmap`. Inside,
+log2(nside) is passed to the compiled kernel as a traced scalar, so one compilation serves
+every nside. Integer math is int32: npix <= 12 * 1024^2 < 2^31, as is every intermediate.
 
 Bit-exactness with healpy in float64 (`jax.enable_x64`). HEALPix decides cell membership
 with exact comparisons, so a direction on or within rounding of a cell boundary is binned
 by the last bit of a few float operations. We evaluate the same operations in the same
 order as the C++ code and stop XLA from changing their rounding: `lax.optimization_barrier`
 keeps it from contracting a product and a sum into one FMA, from rewriting `a / 3` as
-`a * (1/3)` and from rewriting `1 / sqrt(r)` as `rsqrt(r)` (all three happen on CPU without
-it, measured). The one operation we cannot pin down is `atan2`: XLA's float64 atan2 differs
+`a * (1/3)` and from rewriting `1 / sqrt(r)` as `rsqrt(r)` (all three happen on CPU; without
+the barriers 35,710 of 876,300 constructed boundary directions disagreed with healpy, with
+them none). The one operation we cannot pin down is `atan2`: XLA's float64 atan2 differs
 from glibc's by one ulp on ~7% of inputs, so a direction within ~1e-16 rad of an azimuthal
-cell edge may land in the neighbouring cell. Directions with exactly representable azimuth
-(phi = 0, pi/2, pi, x = +-y) and random directions match healpy exactly (tests).
+cell edge could land in the neighbouring cell (none did among ~300k constructed boundary
+directions at random azimuth). Checked on CPU only; GPU kernels use other atan2/sqrt code.
 In float32 the answer differs from healpy (float64) only within float32 rounding of a
-boundary (measured in tests/test_healpix.py: at most a few per 100k random directions).
+boundary: measured 0 to 1 per 100k random directions for nside <= 16.
 """
 
 import functools
@@ -35,8 +37,8 @@ from jax import lax
 
 MAX_NSIDE = 1024
 
-# Face layout (HEALPix C++ `jrll` / `jpll`): ring index of each base face's southern
-# corner in units of nside, and its azimuth in units of pi/4.
+# Base-face layout (HEALPix C++ `jrll` / `jpll`): the ring of each face's southern vertex
+# in units of nside, and the azimuth of its central meridian in units of pi/4.
 _FACE_RING = np.array([2, 2, 2, 2, 3, 3, 3, 3, 4, 4, 4, 4], np.int32)
 _FACE_PHI = np.array([1, 3, 5, 7, 0, 2, 4, 6, 1, 3, 5, 7], np.int32)
 
@@ -265,9 +267,8 @@ def _ring_of_nest_pixel(ipix, order):
 def _pix2vec(ipix, order, nest: bool, dtype):
   n = 1 << order
   npix = 12 * n * n
-  ipix = ipix.astype(jnp.int32)
-  valid = (ipix >= 0) & (ipix < npix)
-  safe = jnp.where(valid, ipix, 0)
+  valid = (ipix >= 0) & (ipix < npix)  # before the int32 cast, which could wrap int64 ids
+  safe = jnp.where(valid, ipix, 0).astype(jnp.int32)
   iring, h = (_ring_of_nest_pixel if nest else _ring_of_ring_pixel)(safe, order)
 
   # Pixels per quadrant on this ring: i in the north cap, 4n - i in the south, n between.
@@ -307,18 +308,16 @@ def pix2vec(nside: int, ipix, nest: bool = False, dtype=None):
     arrays; under `jit`, where values cannot be checked, such ids give NaN vectors.
   """
   order = _order(nside)
-  if isinstance(ipix, jax.core.Tracer):
-    ipix_arr = ipix
-  else:
-    ipix_arr = jnp.asarray(ipix)
+  ipix_arr = ipix if isinstance(ipix, jax.core.Tracer) else jnp.asarray(ipix)
+  if not jnp.issubdtype(ipix_arr.dtype, jnp.integer):
+    raise ValueError(f"pix2vec: ipix must be integer, got dtype {ipix_arr.dtype}.")
+  if not isinstance(ipix_arr, jax.core.Tracer):
     host = np.asarray(ipix_arr)
     if host.size and (host.min() < 0 or host.max() >= 12 * 4**order):
       raise ValueError(
         f"pix2vec: ipix must lie in [0, {12 * 4**order}) for nside={1 << order}, "
         f"got values in [{host.min()}, {host.max()}]."
       )
-  if not jnp.issubdtype(ipix_arr.dtype, jnp.integer):
-    raise ValueError(f"pix2vec: ipix must be integer, got dtype {ipix_arr.dtype}.")
   dtype = jnp.dtype(dtype or jax.dtypes.canonicalize_dtype(jnp.float64))
   return _pix2vec(ipix_arr, jnp.int32(order), bool(nest), dtype)
 

@@ -95,9 +95,9 @@ def farthest_point_sample(
     nxt = jnp.argmax(jnp.where(eligible, min_d2, -1.0)).astype(jnp.int32)
     return (min_d2, nxt), nxt
 
-  # A scan that emits each index, not a fori_loop writing into a carried index buffer:
-  # `buffer.at[i].set` in the loop body fails under a vmap over a batch sharded on an Explicit
-  # mesh (ShardingTypeError), and emitting needs no scatter at all.
+  # The reference's loop as a scan that emits each index: no carried index buffer and no
+  # scatter into it. (Under jax 0.12.1 a vmapped loop of any form fails on a batch sharded over
+  # an Explicit mesh axis; the project's Auto mesh is fine.)
   init = (jnp.full((num,), jnp.inf, points.dtype), jnp.int32(0))
   _, rest = lax.scan(step, init, length=n - 1)
   return jnp.concatenate([jnp.zeros((1,), jnp.int32), rest])

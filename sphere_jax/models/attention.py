@@ -22,6 +22,8 @@ import jax.numpy as jnp
 
 AttentionFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
 
+NAMES = ("softmax", "chunked", "linear")  # the values of config.model.attention
+
 
 def softmax_attention(
   q: jax.Array, k: jax.Array, v: jax.Array, *, implementation: str | None = None
@@ -33,12 +35,16 @@ def softmax_attention(
 def chunked_attention(q: jax.Array, k: jax.Array, v: jax.Array, *, chunk: int = 512) -> jax.Array:
   """Exact softmax attention with memory linear in T: queries are processed `chunk` at a time.
 
-  q, k, v: (T, H, D) -> (T, H, D). T need not divide by `chunk`: the last block is padded and the
-  padding rows are dropped (padding sits on the query side only, so no key is masked).
+  q, k, v: (T, H, D) -> (T, H, D). `chunk` bounds the block size; the blocks are balanced
+  (ceil(T / chunk) blocks of equal size), so a HEALPix T = 12 nside^2 such as 768 runs as 2 blocks
+  of 384 rather than 512 + 256 padded to 2 x 512. What padding remains sits on the query side
+  only (no key is masked) and its rows are dropped.
   """
+  if chunk < 1:
+    raise ValueError(f"chunked_attention: chunk={chunk} must be >= 1 (config.model.attention_chunk)")
   t = q.shape[0]
-  chunk = min(chunk, t)
-  num_chunks = -(-t // chunk)
+  num_chunks = -(-t // min(chunk, t))
+  chunk = -(-t // num_chunks)
   pad = num_chunks * chunk - t
   q_blocks = jnp.pad(q, ((0, pad), (0, 0), (0, 0))).reshape(num_chunks, chunk, *q.shape[1:])
 

@@ -330,7 +330,7 @@ def official_from_hf(tensors: Mapping[str, np.ndarray], source: str) -> dict[str
 
   Raises:
     CheckpointError: for an unexpected or missing key or mismatched query/key/value, naming the
-      Hugging Face key and `source`. Missing keys are reported by `params_from_official`.
+      Hugging Face key and `source`.
   """
   out: dict[str, np.ndarray] = {}
   qkv: dict[tuple[int, str], dict[int, tuple[str, np.ndarray]]] = collections.defaultdict(dict)

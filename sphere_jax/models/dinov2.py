@@ -46,7 +46,7 @@ def _cubic_coefficients(t: float) -> tuple[float, float, float, float]:
   return far(t + 1.0), near(t), near(1.0 - t), far(2.0 - t)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def bicubic_matrix(in_size: int, scale_factor: float) -> np.ndarray:
   """torch's 1-D bicubic resampling (align_corners=False, no antialias) as a matrix.
 
@@ -118,9 +118,7 @@ class Mlp(nnx.Module):
 
 def _layer_norm(dim: int, dtype, rngs: nnx.Rngs) -> nnx.LayerNorm:
   # Two-pass variance: x_prenorm tokens can have large means, where E[x^2] - E[x]^2 cancels.
-  return nnx.LayerNorm(
-    dim, epsilon=LAYERNORM_EPS, use_fast_variance=False, dtype=dtype, rngs=rngs
-  )
+  return nnx.LayerNorm(dim, epsilon=LAYERNORM_EPS, use_fast_variance=False, dtype=dtype, rngs=rngs)
 
 
 class Block(nnx.Module):

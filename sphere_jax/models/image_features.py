@@ -84,10 +84,10 @@ def point_image_features(tokens: jax.Array, pixel_index: jax.Array, crop_size: i
     return tokens[r, c].astype(jnp.float32)
 
   # aten's order: h0lambda * (w0lambda * x00 + w1lambda * x01) + h1lambda * (...).
-  out = wr0[:, None] * (wc0[:, None] * tap(r0, c0) + wc1[:, None] * tap(r0, c1)) + wr1[
-    :, None
-  ] * (wc0[:, None] * tap(r1, c0) + wc1[:, None] * tap(r1, c1))
-  return out.astype(tokens.dtype)
+  wc0, wc1 = wc0[:, None], wc1[:, None]
+  top = wc0 * tap(r0, c0) + wc1 * tap(r0, c1)
+  bottom = wc0 * tap(r1, c0) + wc1 * tap(r1, c1)
+  return (wr0[:, None] * top + wr1[:, None] * bottom).astype(tokens.dtype)
 
 
 class FrozenDinoV2(nnx.Module):

@@ -69,14 +69,11 @@ class SpherePose(nnx.Module):
     dtype = _DTYPES[cfg.dtype]
 
     in_dim = 3 * self.use_rgb + self.use_radius
-    # Image features: DINOv2 (frozen, held under the name `dinov2` so FROZEN finds it),
-    # a trainable ResNet18 (the paper's ablation), or none.
-    backbone, image_dim = image_features.build_image_backbone(cfg.image_features, cfg, rngs=rngs)
-    self.image_name = cfg.image_features
-    if cfg.image_features == "dinov2":
-      self.dinov2 = backbone
-    elif backbone is not None:
-      self.image_backbone = backbone
+    # Image features: frozen DINOv2 (its weights sit under a 'dinov2' path, which is how
+    # FROZEN finds them), a trainable ResNet18 (the paper's ablation), or none.
+    self.image_backbone, image_dim = image_features.build_image_backbone(
+      cfg.image_features, cfg, rngs=rngs
+    )
     in_dim += image_dim
 
     # Point backbone: ColorPointNet++ (RGB in, no xyz in any feature: SO(3)-invariant),
@@ -141,9 +138,8 @@ class SpherePose(nnx.Module):
     feats = []
     if self.use_rgb:
       feats.append(rgb)
-    if self.image_name != "none":
-      backbone = self.dinov2 if self.image_name == "dinov2" else self.image_backbone
-      tokens = backbone(image)  # (B, h, w, D)
+    if self.image_backbone is not None:
+      tokens = self.image_backbone(image)  # (B, h, w, D)
       sample = functools.partial(image_features.point_image_features, crop_size=self.crop_size)
       feats.append(jax.vmap(sample)(tokens, pixel_index).astype(points.dtype))
     if self.use_radius:

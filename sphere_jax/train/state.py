@@ -74,8 +74,15 @@ def split_model(model: PoseModel):
 
 
 def merge_model(model_def: ModelDef, params, frozen, batch_stats) -> PoseModel:
-  """Rebuilds the NNX model from its state pytrees."""
-  return nnx.merge(model_def.graphdef, params, frozen, batch_stats, model_def.rngs)
+  """Rebuilds the NNX model from its state pytrees, with Variables of the current trace.
+
+  `nnx.merge` reuses the Variable objects of the States it is given, and NNX refuses to
+  mutate a Variable from a trace other than its own (BatchNorm's running statistics, the
+  Dropout key that `nnx.reseed` sets). The identity `tree.map` makes fresh Variables here,
+  so the ModelDef's RNG state, created outside any jit, can be merged inside one.
+  """
+  states = jax.tree.map(lambda x: x, (params, frozen, batch_stats, model_def.rngs))
+  return nnx.merge(model_def.graphdef, *states)
 
 
 def build_model(config: ml_collections.ConfigDict, seed: int | None = None) -> PoseModel:

@@ -10,7 +10,8 @@ from sphere_jax.data.synthetic.dataset import generate
 def main(argv: list[str] | None = None) -> None:
   parser = argparse.ArgumentParser(
     prog="python -m sphere_jax.data.synthetic",
-    description="Procedural NOCS-category scenes written in the CAMERA25 layout.")
+    description="Procedural NOCS-category scenes written in the CAMERA25 layout.",
+  )
   parser.add_argument("--out", required=True, help="dataset root")
   parser.add_argument("--train", type=int, default=2000, help="train images (camera/train)")
   parser.add_argument("--test", type=int, default=100, help="test images (camera/val)")
@@ -27,12 +28,22 @@ def main(argv: list[str] | None = None) -> None:
       rate = done / max(time.time() - start, 1e-9)
       print(f"\r{done}/{total} images, {rate:.1f} images/s", end="", file=sys.stderr, flush=True)
 
-  info = generate(args.out, args.train, args.test, seed=args.seed, depth_noise=args.depth_noise,
-                  workers=args.workers, train_models=args.train_models,
-                  val_models=args.val_models, progress=progress)
+  info = generate(
+    args.out,
+    args.train,
+    args.test,
+    seed=args.seed,
+    depth_noise=args.depth_noise,
+    workers=args.workers,
+    train_models=args.train_models,
+    val_models=args.val_models,
+    progress=progress,
+  )
   print(file=sys.stderr)
-  print(f"wrote {args.out}: {info['num_images']} images, labelled instances "
-        f"{info['labelled_instances']} in {time.time() - start:.1f} s")
+  print(
+    f"wrote {args.out}: {info['num_images']} images, labelled instances "
+    f"{info['labelled_instances']} in {time.time() - start:.1f} s"
+  )
 
 
 if __name__ == "__main__":

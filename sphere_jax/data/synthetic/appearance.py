@@ -173,8 +173,15 @@ def sample_table(rng: np.random.Generator) -> TableLook:
     color = np.stack([_random_color(rng, sat=(0.0, 0.6)), _random_color(rng, sat=(0.0, 0.6))])
   ang = rng.uniform(0, np.pi)
   waves = np.concatenate([rng.normal(size=(3, 2)) * 4.0, rng.uniform(0, 2 * np.pi, (3, 1))], 1)
-  return TableLook(kind, color, float(rng.uniform(3, 14)), np.array([np.cos(ang), np.sin(ang)]),
-                   waves, _grey(rng, 0.15, 0.5), rng.uniform(0.7, 1.4, 2))
+  return TableLook(
+    kind,
+    color,
+    float(rng.uniform(3, 14)),
+    np.array([np.cos(ang), np.sin(ang)]),
+    waves,
+    _grey(rng, 0.15, 0.5),
+    rng.uniform(0.7, 1.4, 2),
+  )
 
 
 def table_albedo(look: TableLook, xz: np.ndarray) -> np.ndarray:
@@ -188,8 +195,9 @@ def table_albedo(look: TableLook, xz: np.ndarray) -> np.ndarray:
   across = xz @ np.array([-d[1], d[0]], f32)
   freq = f32(look.freq)
   if look.kind == 0:  # wood grain: wavy bands across the grain
-    t = 0.5 + 0.5 * np.sin(f32(2 * np.pi) * freq * (across + f32(0.03) * np.sin(f32(9) * along)
-                                                    + f32(0.02) * noise))
+    t = 0.5 + 0.5 * np.sin(
+      f32(2 * np.pi) * freq * (across + f32(0.03) * np.sin(f32(9) * along) + f32(0.02) * noise)
+    )
     t = t**3
   elif look.kind == 1:  # tiles with grout lines
     size = f32(0.06) * freq
@@ -211,8 +219,14 @@ class Light(NamedTuple):
   ambient: float
 
 
-def shade(albedo: np.ndarray, normal: np.ndarray, point: np.ndarray, light: Light,
-          specular: np.ndarray, shininess: np.ndarray) -> np.ndarray:
+def shade(
+  albedo: np.ndarray,
+  normal: np.ndarray,
+  point: np.ndarray,
+  light: Light,
+  specular: np.ndarray,
+  shininess: np.ndarray,
+) -> np.ndarray:
   """(N, 3) linear RGB: ambient + Lambert + Blinn-Phong, normals flipped to face the camera.
 
   Args:

@@ -20,7 +20,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from sphere_jax.data.synthetic import labels, render, scene, shapes, writer
+from sphere_jax.data.synthetic import labels, raster, render, scene, shapes, writer
 
 VERSION = 1
 MAX_ATTEMPTS = 20  # re-draws of an image whose instances are all too occluded (or too big)
@@ -35,8 +35,9 @@ class ImageSummary(NamedTuple):
   attempts: int
 
 
-def render_image(seed: int, split: str, index: int, models_per_category: int,
-                 depth_noise: bool = False) -> tuple[scene.Frame, labels.Annotation, int]:
+def render_image(
+  seed: int, split: str, index: int, models_per_category: int, depth_noise: bool = False
+) -> tuple[render.Frame, labels.Annotation, int]:
   """Frame and labels of one image, re-drawn (deterministically) until `labels.acceptable`."""
   for attempt in range(MAX_ATTEMPTS):
     frame = scene.sample_frame(seed, split, index, models_per_category, depth_noise, attempt)
@@ -52,7 +53,9 @@ def _image_task(args) -> ImageSummary:
   writer.write_frame(root, split, index, frame, annotation)
   kept = set(annotation.instance_ids)
   return ImageSummary(
-    split, index, list(annotation.class_ids),
+    split,
+    index,
+    list(annotation.class_ids),
     [i.model.category + 1 for i in frame.instances if i.inst_id not in kept],
     sum(1 for c, v in zip(annotation.class_ids, annotation.handle_visibility) if v == 0),
     attempts,
@@ -70,9 +73,17 @@ def _map(pool, fn, tasks: list) -> Iterable:
   return map(fn, tasks) if pool is None else pool.imap(fn, tasks, chunksize=4)
 
 
-def generate(out: str, num_train: int, num_test: int, seed: int = 0, depth_noise: bool = False,
-             workers: int = 2, train_models: int = 50, val_models: int = 10,
-             progress=None) -> dict:
+def generate(
+  out: str,
+  num_train: int,
+  num_test: int,
+  seed: int = 0,
+  depth_noise: bool = False,
+  workers: int = 2,
+  train_models: int = 50,
+  val_models: int = 10,
+  progress=None,
+) -> dict:
   """Writes the dataset under `out` and returns the contents of synthetic_info.json.
 
   Args:
@@ -96,8 +107,11 @@ def generate(out: str, num_train: int, num_test: int, seed: int = 0, depth_noise
     split: [(seed, split, c, i) for c in range(len(shapes.CATEGORIES)) for i in range(n)]
     for split, _, n in splits
   }
-  image_tasks = [(out, seed, split, i, n_models, depth_noise)
-                 for split, n_images, n_models in splits for i in range(n_images)]
+  image_tasks = [
+    (out, seed, split, i, n_models, depth_noise)
+    for split, n_images, n_models in splits
+    for i in range(n_images)
+  ]
   # spawn, not fork: callers (train.py) may have JAX's threads running.
   pool = multiprocessing.get_context("spawn").Pool(workers) if workers > 1 else None
   with pool or contextlib.nullcontext():
@@ -110,13 +124,15 @@ def generate(out: str, num_train: int, num_test: int, seed: int = 0, depth_noise
       summaries.append(summary)
       if progress is not None:
         progress(done + 1, len(image_tasks))
-  info = _write_lists_and_info(out, summaries, seed, depth_noise, num_train, num_test,
-                               train_models, val_models)
+  info = _write_lists_and_info(
+    out, summaries, seed, depth_noise, num_train, num_test, train_models, val_models
+  )
   return info
 
 
-def _write_lists_and_info(out, summaries, seed, depth_noise, num_train, num_test, train_models,
-                          val_models) -> dict:
+def _write_lists_and_info(
+  out, summaries, seed, depth_noise, num_train, num_test, train_models, val_models
+) -> dict:
   def write_list(name, keys):
     with open(os.path.join(out, "camera", name), "w") as f:
       f.writelines(k + "\n" for k in keys)
@@ -131,30 +147,38 @@ def _write_lists_and_info(out, summaries, seed, depth_noise, num_train, num_test
     ids = [c for s in items for c in getattr(s, field)]
     return {name: ids.count(k + 1) for k, name in enumerate(shapes.CATEGORIES)}
 
-  cam = render.CAMERA25
+  cam = raster.CAMERA25
   info = {
     "generator": "sphere_jax.data.synthetic",
     "version": VERSION,
     "seed": seed,
     "depth_noise": depth_noise,
     "num_images": {"train": num_train, "val": num_test},
-    "images_per_scene": writer.IMAGES_PER_SCENE,
+    "images_per_scene": scene.IMAGES_PER_SCENE,
     "models_per_category": {"train": train_models, "val": val_models},
     "labelled_instances": {"train": counts(train, "class_ids"), "val": counts(val, "class_ids")},
-    "unlabelled_instances": {"train": counts(train, "unlabelled"),
-                             "val": counts(val, "unlabelled")},
-    "mugs_with_hidden_handle": {"train": sum(s.hidden_handles for s in train),
-                                "val": sum(s.hidden_handles for s in val)},
-    "images_without_labels": {"train": sum(not s.class_ids for s in train),
-                              "val": sum(not s.class_ids for s in val)},
+    "unlabelled_instances": {
+      "train": counts(train, "unlabelled"),
+      "val": counts(val, "unlabelled"),
+    },
+    "mugs_with_hidden_handle": {
+      "train": sum(s.hidden_handles for s in train),
+      "val": sum(s.hidden_handles for s in val),
+    },
+    "images_without_labels": {
+      "train": sum(not s.class_ids for s in train),
+      "val": sum(not s.class_ids for s in val),
+    },
     "redrawn_images": sum(s.attempts > 1 for s in summaries),
     "categories": list(shapes.CATEGORIES),
     "synsets": list(shapes.SYNSETS),
     "intrinsics": [cam.fx, cam.fy, cam.cx, cam.cy],
     "image_size": [cam.height, cam.width],
     "min_valid_pixels": labels.MIN_PIXELS,
-    "handle_visible_rule": (f">= {labels.HANDLE_MIN_PIXELS} handle pixels and >= "
-                            f"{labels.HANDLE_MIN_FRACTION:.0%} of the mug's visible pixels"),
+    "handle_visible_rule": (
+      f">= {labels.HANDLE_MIN_PIXELS} handle pixels and >= "
+      f"{labels.HANDLE_MIN_FRACTION:.0%} of the mug's visible pixels"
+    ),
     "conventions": {
       "pose": "p_cam = scale * R @ (nocs - 0.5) + t, OpenCV camera frame, metres",
       "nocs_frame": "y up, tight box centred at 0.5 with diagonal 1",

@@ -14,7 +14,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from sphere_jax.data.synthetic import scene, shapes
+from sphere_jax.data.synthetic import render, shapes
 
 MIN_PIXELS = 64
 HANDLE_MIN_PIXELS = 16
@@ -37,7 +37,7 @@ class Annotation(NamedTuple):
   masks: np.ndarray  # (H, W, n) bool visible mask of each instance
 
 
-def annotate(frame: scene.Frame) -> Annotation:
+def annotate(frame: render.Frame) -> Annotation:
   """Labels of the instances with at least `MIN_PIXELS` valid-depth pixels."""
   keep, boxes, handles, masks = [], [], [], []
   valid = frame.depth > 0

@@ -111,8 +111,9 @@ def lathe(strips: list[np.ndarray], parts: list[int], segments: int = 48) -> Mes
   return _orient_outward(mesh)
 
 
-def tube(curve: np.ndarray, radius_in_plane: float, radius_normal: float, part: int,
-         segments: int = 16) -> Mesh:
+def tube(
+  curve: np.ndarray, radius_in_plane: float, radius_normal: float, part: int, segments: int = 16
+) -> Mesh:
   """A closed tube with elliptical cross-section swept along a curve in the z = 0 plane.
 
   Args:
@@ -141,18 +142,21 @@ def tube(curve: np.ndarray, radius_in_plane: float, radius_normal: float, part: 
   base = n * segments
   c0, c1 = base + np.arange(segments), base + segments + np.arange(segments)
   cen0, cen1 = base + 2 * segments, base + 2 * segments + 1
-  caps = np.concatenate([
-    np.stack([np.full(segments, cen0), np.roll(c0, -1), c0], 1),
-    np.stack([np.full(segments, cen1), c1, np.roll(c1, -1)], 1),
-  ])
+  caps = np.concatenate(
+    [
+      np.stack([np.full(segments, cen0), np.roll(c0, -1), c0], 1),
+      np.stack([np.full(segments, cen1), c1, np.roll(c1, -1)], 1),
+    ]
+  )
   vertices = np.concatenate([ring.reshape(-1, 3)] + cap_v)
   faces = np.concatenate([side, caps])
   mesh = Mesh(vertices, faces, np.full(len(faces), part, np.int8))
   return _orient_outward(mesh)
 
 
-def prism(polygon: np.ndarray, z0: float, z1: float, part: int, cap_part: int | None = None
-          ) -> Mesh:
+def prism(
+  polygon: np.ndarray, z0: float, z1: float, part: int, cap_part: int | None = None
+) -> Mesh:
   """A convex polygon in the xy-plane extruded from z0 to z1 (smooth sides, sharp caps).
 
   Args:
@@ -180,8 +184,7 @@ def prism(polygon: np.ndarray, z0: float, z1: float, part: int, cap_part: int | 
   return _orient_outward(Mesh(vertices, faces, parts))
 
 
-def rounded_rect(width: float, height: float, radius: float, corner_points: int = 5
-                 ) -> np.ndarray:
+def rounded_rect(width: float, height: float, radius: float, corner_points: int = 5) -> np.ndarray:
   """(4 * corner_points, 2) convex rounded rectangle centred at 0, counter-clockwise."""
   radius = min(radius, 0.5 * min(width, height) - 1e-6)
   hx, hy = 0.5 * width - radius, 0.5 * height - radius

@@ -9,8 +9,9 @@ import cv2
 import numpy as np
 
 
-def corrupt_depth(depth: np.ndarray, facing: np.ndarray, dark_glossy: np.ndarray,
-                  rng: np.random.Generator) -> np.ndarray:
+def corrupt_depth(
+  depth: np.ndarray, facing: np.ndarray, dark_glossy: np.ndarray, rng: np.random.Generator
+) -> np.ndarray:
   """Returns a noisy copy of a metric depth map (0 = invalid stays invalid).
 
   Args:

@@ -1,176 +1,244 @@
-"""Vectorised NumPy triangle rasteriser with a z-buffer, in the OpenCV pinhole camera frame.
+"""Renders a sampled scene to colour, depth, instance mask, NOCS map and part map.
 
-Pixel (row v, column u) has its centre at image coordinates (u, v), so a camera-frame point
-(x, y, z) projects to u = fx x / z + cx, v = fy y / z + cy and a pixel back-projects to
-z * ((u - cx) / fx, (v - cy) / fy, 1): exactly the NOCS loaders' convention.
-
-Every (triangle, row of its screen box) pair yields the interval of covered columns, and every
-covered (triangle, pixel) pair is evaluated in one array pass: edge functions give screen-space
-barycentrics w (inside iff all w >= -eps, inclusive so shared edges leave no holes), and the depth is exact for a planar triangle because 1/z is affine in
-screen space: 1/z = sum_k w_k / z_k. The nearest candidate per pixel wins (np.minimum.at).
+Objects go through the z-buffered rasteriser (`raster`); each visible object pixel's surface
+point is z * ray, mapped back to the object frame by the inverse pose, so its NOCS value and
+its depth agree exactly (up to float64 rounding). The table top and the floor are planes: their
+depth is ray-cast per pixel and their texture is a homography warp of a per-scene texture image
+(cv2.warpPerspective), the cheapest way to texture a plane with filtering.
 """
 
-import functools
 from typing import NamedTuple
 
+import cv2
 import numpy as np
 
-_EPS = 1e-7  # barycentric tolerance: a hair of overlap along shared edges instead of cracks
-_NEAR = 0.01  # metres; triangles with a vertex nearer than this are dropped
+from sphere_jax.data.synthetic import appearance, noise, raster, shapes
+
+MAX_RANGE = 5.0  # metres; farther surfaces read as invalid depth (0)
+FLOOR_DROP = 0.72  # metres from the table top down to the floor
+TEXEL = 0.0025  # metres per table texture pixel
+SHADOW_STEP = 4  # contact shadows are evaluated on a grid this many texels apart
 
 
-class Camera(NamedTuple):
-  fx: float
-  fy: float
-  cx: float
-  cy: float
-  height: int
-  width: int
+class Instance(NamedTuple):
+  inst_id: int  # 1-based id in the mask; 0 for distractors (never in the mask)
+  model: shapes.Model
+  scale: float  # metric diagonal of the tight box
+  rotation: np.ndarray  # (3, 3) object -> camera
+  translation: np.ndarray  # (3,) metres, camera frame
+  look: appearance.Look
 
 
-CAMERA25 = Camera(577.5, 577.5, 319.5, 239.5, 480, 640)
+class View(NamedTuple):
+  """Camera placement and lighting of one image."""
+
+  r_wc: np.ndarray  # (3, 3) world -> camera rotation
+  eye: np.ndarray  # (3,) camera centre in the world (y up, table top y = 0)
+  table_centre: np.ndarray  # (2,) world (x, z) of the table's centre
+  light: appearance.Light
 
 
-class Raster(NamedTuple):
-  face: np.ndarray  # (H * W,) int64 index of the visible triangle, -1 where none
-  depth: np.ndarray  # (H * W,) float64 z of the visible surface, inf where none
+class Frame(NamedTuple):
+  rgb: np.ndarray  # (H, W, 3) uint8 RGB
+  depth: np.ndarray  # (H, W) uint16 millimetres, 0 invalid
+  mask: np.ndarray  # (H, W) uint8 instance id, 255 background (table, floor, distractors)
+  nocs: np.ndarray  # (H, W, 3) float64 unquantised NOCS, 0 outside instances
+  part: np.ndarray  # (H, W) int8 material slot of the visible instance surface, -1 elsewhere
+  instances: list[Instance]  # the category instances (inst_id >= 1)
 
 
-@functools.lru_cache(maxsize=4)
-def pixel_rays(camera: Camera, dtype=np.float64) -> np.ndarray:
-  """(H * W, 3) read-only rays ((u - cx) / fx, (v - cy) / fy, 1), row-major; z = 1 so that a
-  depth z gives the camera-frame point z * ray."""
-  v, u = np.mgrid[0 : camera.height, 0 : camera.width].astype(np.float64)
-  rays = np.stack([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, np.ones_like(u)], -1)
-  rays = rays.reshape(-1, 3).astype(dtype)
-  rays.setflags(write=False)
-  return rays
+def table_texture(look: appearance.TableLook) -> np.ndarray:
+  """(rows, cols, 4) uint8 RGBA texture of the table top, rows along world z, cols along x;
+  alpha 255 marks the table (the warp's border is 0, so alpha also gives the table outline).
+
+  The pattern is evaluated every 2 texels and upsampled (cubic): it is smooth at that scale and
+  this is the per-scene cost of the background.
+  """
+  cols, rows = np.ceil(2 * look.half_extent / TEXEL).astype(int)
+  step = 2 * TEXEL
+  x = (np.arange((cols + 1) // 2, dtype=np.float32) + 0.5) * step - look.half_extent[0]
+  z = (np.arange((rows + 1) // 2, dtype=np.float32) + 0.5) * step - look.half_extent[1]
+  xz = np.stack(np.broadcast_arrays(x[None, :], z[:, None]), -1).reshape(-1, 2)
+  coarse = (appearance.table_albedo(look, xz) * 255 + 0.5).astype(np.uint8)
+  coarse = coarse.reshape(len(z), len(x), 3)
+  rgb = cv2.resize(coarse, (2 * len(x), 2 * len(z)), interpolation=cv2.INTER_CUBIC)[:rows, :cols]
+  return np.concatenate([rgb, np.full((rows, cols, 1), 255, np.uint8)], -1)
 
 
-def _edge_coefficients(u: np.ndarray, v: np.ndarray):
-  """Per-triangle (a, b, c), each (T, 3), with barycentric w_k(col, row) = a_k col + b_k row + c_k."""
-  u0, u1, u2 = u.T
-  v0, v1, v2 = v.T
-  area = (u1 - u0) * (v2 - v0) - (u2 - u0) * (v1 - v0)
-  a = np.stack([v1 - v2, v2 - v0, v0 - v1], 1)
-  b = np.stack([u2 - u1, u0 - u2, u1 - u0], 1)
-  c = np.stack([u1 * v2 - u2 * v1, u2 * v0 - u0 * v2, u0 * v1 - u1 * v0], 1)
-  return a / area[:, None], b / area[:, None], c / area[:, None], area
+def _plane_homography(camera: raster.Camera, view: View, plane_y: float, half_extent):
+  """3x3 map from image pixels (u, v, 1) to table-texture pixels (col, row, 1) on y = plane_y.
+
+  A pixel's world ray is q = R^T K^-1 (u, v, 1); it meets the plane at eye + t q with
+  t = -(eye_y - plane_y) / q_y, whose (x, z) is, homogeneously, A q below.
+  """
+  k_inv = np.array(
+    [
+      [1 / camera.fx, 0, -camera.cx / camera.fx],
+      [0, 1 / camera.fy, -camera.cy / camera.fy],
+      [0, 0, 1],
+    ]
+  )
+  ex, ey, ez = view.eye[0], view.eye[1] - plane_y, view.eye[2]
+  a = np.array([[-ey, ex, 0.0], [0.0, ez, -ey], [0.0, 1.0, 0.0]])
+  (cx, cz), (hx, hz) = view.table_centre, half_extent
+  to_texel = np.array(
+    [[1 / TEXEL, 0, (hx - cx) / TEXEL - 0.5], [0, 1 / TEXEL, (hz - cz) / TEXEL - 0.5], [0, 0, 1]]
+  )
+  return to_texel @ a @ view.r_wc.T @ k_inv
 
 
-def _project(triangles: np.ndarray, camera: Camera):
-  z = triangles[..., 2]
-  u = camera.fx * triangles[..., 0] / z + camera.cx
-  v = camera.fy * triangles[..., 1] / z + camera.cy
-  return u, v, z
+def _contact_shadow(instances, view: View, table: appearance.TableLook, shape) -> np.ndarray:
+  """(rows, cols) float32 darkening of the table under each object, pushed away from the light,
+  on the coarse shadow grid of the table texture."""
+  rows, cols = (-(-np.asarray(shape) // SHADOW_STEP)).astype(int)
+  step = SHADOW_STEP * TEXEL
+  x = (
+    np.arange(cols, dtype=np.float32) * step
+    + 0.5 * step
+    - table.half_extent[0]
+    + view.table_centre[0]
+  )
+  z = (
+    np.arange(rows, dtype=np.float32) * step
+    + 0.5 * step
+    - table.half_extent[1]
+    + view.table_centre[1]
+  )
+  shade = np.ones((rows, cols), np.float32)
+  light_w = view.r_wc.T @ view.light.direction
+  for inst in instances:
+    c = (view.r_wc.T @ inst.translation + view.eye)[[0, 2]]
+    c = c - light_w[[0, 2]] / max(light_w[1], 0.3) * 0.3 * inst.scale
+    inv = np.float32(1.0 / (0.35 * inst.scale) ** 2)
+    d2 = ((x[None, :] - np.float32(c[0])) ** 2 + (z[:, None] - np.float32(c[1])) ** 2) * inv
+    shade *= 1.0 - 0.45 * np.exp(-np.minimum(d2, 30.0))
+  return shade
 
 
-def rasterize(triangles: np.ndarray, camera: Camera, cull_backfaces: bool = True,
-              chunk: int = 1 << 20) -> Raster:
-  """Z-buffered visibility of triangles.
+def _background(instances, view, table, tex, camera, z_table_finite):
+  """(H * W, 3) float32 shaded table/floor colour and (H * W,) bool on-table mask."""
+  h, w = camera.height, camera.width
+  m = _plane_homography(camera, view, 0.0, table.half_extent)
+  flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+  warped = cv2.warpPerspective(
+    tex, m, (w, h), flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0, 0)
+  ).reshape(-1, 4)
+  shadow_grid = _contact_shadow(instances, view, table, tex.shape[:2])
+  f = SHADOW_STEP
+  to_grid = np.array([[1 / f, 0, -(f - 1) / (2 * f)], [0, 1 / f, -(f - 1) / (2 * f)], [0, 0, 1]])
+  shadow = cv2.warpPerspective(
+    shadow_grid, to_grid @ m, (w, h), flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=1.0
+  ).reshape(-1)
+  on_table = z_table_finite & (warped[:, 3] >= 128)
+  light = view.light
+  up_c = view.r_wc[:, 1]
+  diffuse = light.ambient + max(float(up_c @ light.direction), 0.0) * light.color
+  gain = (diffuse / 255.0).astype(np.float32)
+  # Texture colour in the table, floor colour outside (alpha blends the two along the edge).
+  rgb = warped[:, :3] * shadow[:, None]
+  rgb += (255 - warped[:, 3:]).astype(np.float32) * table.floor.astype(np.float32)
+  rgb *= gain
+  return rgb, on_table
+
+
+def render(
+  instances: list[Instance],
+  view: View,
+  table: appearance.TableLook,
+  texture: np.ndarray,
+  rng: np.random.Generator,
+  depth_noise: bool = False,
+  camera: raster.Camera = raster.CAMERA25,
+) -> Frame:
+  """Renders the instances (category objects and distractors) on the table.
 
   Args:
-    triangles: (T, 3, 3) float64 vertices in the camera frame (metres), wound counter-clockwise
-      seen from outside when `cull_backfaces`.
+    instances: everything on the table, posed in the camera frame.
+    view: camera placement and light.
+    table: the table's look; texture: its `table_texture`.
+    rng: the image's generator (exposure, sensor noise, depth corruption).
+    depth_noise: corrupt the depth (`noise.corrupt_depth`).
     camera: intrinsics and image size.
-    cull_backfaces: drop triangles whose outward normal points away from the camera (exact for
-      closed, outward-wound meshes; halves the work).
-    chunk: maximum (triangle, pixel) pairs evaluated at once (bounds memory).
-
-  Returns:
-    The visible triangle and its depth per pixel.
   """
-  if triangles.ndim != 3 or triangles.shape[1:] != (3, 3):
-    raise ValueError(f"triangles must be (T, 3, 3), got {triangles.shape}")
-  height, width = camera.height, camera.width
-  ok = np.all(triangles[..., 2] > _NEAR, axis=1)
-  if cull_backfaces:
-    normal = np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0])
-    ok &= np.einsum("ij,ij->i", normal, triangles[:, 0]) < 0
-  index = np.nonzero(ok)[0]
-  u, v, z = _project(triangles[index], camera)
-  a, b, c, area = _edge_coefficients(u, v)
-  col0 = np.maximum(np.ceil(u.min(1)), 0).astype(np.int64)
-  col1 = np.minimum(np.floor(u.max(1)), width - 1).astype(np.int64)
-  row0 = np.maximum(np.ceil(v.min(1)), 0).astype(np.int64)
-  row1 = np.minimum(np.floor(v.max(1)), height - 1).astype(np.int64)
-  valid = (col1 >= col0) & (row1 >= row0) & (np.abs(area) > 1e-12)
-  keep = np.nonzero(valid)[0]
-  index, z, a, b, c = index[keep], z[keep], a[keep], b[keep], c[keep]
-  col0, col1, row0, row1 = col0[keep], col1[keep], row0[keep], row1[keep]
+  h, w = camera.height, camera.width
+  rays = raster.pixel_rays(camera)
+  verts, norms, faces, face_inst, face_part = [], [], [], [], []
+  offset = 0
+  for k, inst in enumerate(instances):
+    m = inst.model
+    verts.append(inst.scale * m.mesh.vertices @ inst.rotation.T + inst.translation)
+    norms.append(m.normals @ inst.rotation.T)
+    faces.append(m.mesh.faces + offset)
+    face_inst.append(np.full(len(m.mesh.faces), k))
+    face_part.append(m.mesh.parts)
+    offset += len(m.mesh.vertices)
+  verts, norms, faces = np.concatenate(verts), np.concatenate(norms), np.concatenate(faces)
+  face_inst, face_part = np.concatenate(face_inst), np.concatenate(face_part)
+  tris = verts[faces]
+  vis = raster.rasterize(tris, camera)
 
-  # Scanline spans: on row j, w_k >= -eps is a half-line in the column for each edge k, so the
-  # covered columns are an interval; enumerating only those keeps long thin slivers cheap.
-  box_h = row1 - row0 + 1
-  t = np.repeat(np.arange(len(index)), box_h)
-  row = row0[t] + np.arange(len(t)) - np.repeat(np.cumsum(box_h) - box_h, box_h)
-  e = b[t] * row[:, None] + c[t]  # (R, 3): w_k = a_k col + e_k
-  ak = a[t]
-  with np.errstate(divide="ignore", invalid="ignore"):
-    bound = (-_EPS - e) / ak
-  lo = np.max(np.where(ak > 0, np.ceil(bound), -np.inf), axis=1)
-  hi = np.min(np.where(ak < 0, np.floor(bound), np.inf), axis=1)
-  empty = np.any((ak == 0) & (e < -_EPS), axis=1)
-  lo = np.maximum(lo, col0[t])
-  hi = np.minimum(hi, col1[t])
-  span = np.where(empty | (hi < lo), 0, hi - lo + 1).astype(np.int64)
-  lo = np.where(span > 0, lo, 0).astype(np.int64)
-  nz = span > 0
-  t, row, lo, span = t[nz], row[nz], lo[nz], span[nz]
+  # Both planes share the normal up_c, so one dot product per pixel gives both depths.
+  up_c = view.r_wc[:, 1]
+  denom = rays @ up_c
+  with np.errstate(divide="ignore"):
+    inv = np.where(denom < -1e-9, -1.0 / denom, np.inf)  # the camera is above both planes
+  z_table = view.eye[1] * inv
+  z_floor = (FLOOR_DROP + view.eye[1]) * inv
+  rgb, on_table = _background(instances, view, table, texture, camera, np.isfinite(z_table))
+  z_bg = np.where(on_table, z_table, z_floor)
+  obj = vis.depth < z_bg
+  z = np.where(obj, vis.depth, z_bg)
+  depth = np.where(z < MAX_RANGE, z, 0.0)
+  miss = ~obj & ~np.isfinite(z_bg)
+  rgb[miss] = np.array([0.55, 0.58, 0.62], np.float32)
 
-  pixels, depths, faces = [], [], []
-  ends = np.cumsum(span)
-  start = 0
-  while start < len(span):
-    base = ends[start - 1] if start else 0
-    stop = max(int(np.searchsorted(ends, base + chunk, side="right")), start + 1)
-    n = span[start:stop]
-    k = np.repeat(np.arange(start, stop), n)
-    ti = t[k]
-    col = lo[k] + np.arange(len(k)) - np.repeat(np.cumsum(n) - n, n)
-    r = row[k]
-    w = a[ti] * col[:, None] + b[ti] * r[:, None] + c[ti]
-    inside = np.all(w >= -_EPS, axis=1)  # guards the spans' rounding at interval ends
-    ti, col, r, w = ti[inside], col[inside], r[inside], w[inside]
-    depths.append(1.0 / np.sum(w / z[ti], axis=1))
-    pixels.append(r * width + col)
-    faces.append(index[ti])
-    start = stop
-  face = np.full(height * width, -1, np.int64)
-  zbuf = np.full(height * width, np.inf)
-  if pixels:
-    pixel, depth, tri = np.concatenate(pixels), np.concatenate(depths), np.concatenate(faces)
-    np.minimum.at(zbuf, pixel, depth)
-    win = depth <= zbuf[pixel]
-    face[pixel[win]] = tri[win]
-  return Raster(face, zbuf)
+  mask = np.full(h * w, 255, np.uint8)
+  nocs = np.zeros((h * w, 3))
+  part = np.full(h * w, -1, np.int8)
+  facing = np.abs(denom) / np.linalg.norm(rays, axis=1) if depth_noise else None
+  dark = np.zeros(h * w, bool)
 
+  pix = np.nonzero(obj)[0]
+  face = vis.face[pix]
+  weights = raster.perspective_weights(tris, face, pix, camera)
+  normal = np.einsum("pk,pkc->pc", weights, norms[faces[face]])
+  normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+  point = vis.depth[pix, None] * rays[pix]
+  inst_of, part_of = face_inst[face], face_part[face]
+  for k, inst in enumerate(instances):
+    sel = inst_of == k
+    if not sel.any():
+      continue
+    p, pt, parts = pix[sel], point[sel], part_of[sel]
+    v = (pt - inst.translation) @ inst.rotation / inst.scale  # R^T (p - t) / s
+    albedo = appearance.object_albedo(inst.look, parts, v)
+    rgb[p] = appearance.shade(
+      albedo, normal[sel], pt, view.light, inst.look.specular[parts], inst.look.shininess[parts]
+    )
+    if facing is not None:
+      facing[p] = np.abs(np.sum(normal[sel] * pt, 1)) / np.linalg.norm(pt, axis=1)
+    if inst.inst_id > 0:
+      mask[p] = inst.inst_id
+      nocs[p] = v + 0.5
+      part[p] = parts
+      dark[p] = inst.look.dark_glossy[parts]
 
-def perspective_weights(triangles: np.ndarray, face: np.ndarray, pixel: np.ndarray,
-                        camera: Camera) -> np.ndarray:
-  """(P, 3) perspective-correct barycentric weights of pixels on their visible triangles.
-
-  Args:
-    triangles: (T, 3, 3) camera-frame vertices, as given to `rasterize`.
-    face: (P,) visible triangle of each pixel.
-    pixel: (P,) flat pixel index row * W + col.
-    camera: intrinsics.
-  """
-  u, v, z = _project(triangles[face], camera)
-  a, b, c, _ = _edge_coefficients(u, v)
-  col = (pixel % camera.width).astype(np.float64)
-  row = (pixel // camera.width).astype(np.float64)
-  w = (a * col[:, None] + b * row[:, None] + c) / z
-  return w / w.sum(1, keepdims=True)
-
-
-def plane_depth(rays: np.ndarray, normal: np.ndarray, offset: float) -> np.ndarray:
-  """(N,) depth z at which each ray z * ray meets the plane normal . p = offset (inf if never)."""
-  return plane_depth_from(rays @ normal, offset)
-
-
-def plane_depth_from(denom: np.ndarray, offset: float) -> np.ndarray:
-  """`plane_depth` given denom = rays @ normal (planes sharing a normal share it)."""
-  with np.errstate(divide="ignore", invalid="ignore"):
-    z = offset / denom
-  return np.where((np.abs(denom) > 1e-12) & (z > _NEAR), z, np.inf)
+  rgb *= np.float32(rng.uniform(0.85, 1.2) * 255.0)  # exposure
+  sensor = rng.standard_normal(rgb.shape, dtype=np.float32)
+  sensor *= np.float32(2.0)
+  rgb += sensor
+  rgb += np.float32(0.5)
+  rgb = np.clip(rgb, 0.0, 255.0, out=rgb).astype(np.uint8)
+  if depth_noise:
+    depth = noise.corrupt_depth(
+      depth.reshape(h, w), facing.reshape(h, w), dark.reshape(h, w), rng
+    ).reshape(-1)
+  depth_mm = np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16)
+  return Frame(
+    rgb.reshape(h, w, 3),
+    depth_mm.reshape(h, w),
+    mask.reshape(h, w),
+    nocs.reshape(h, w, 3),
+    part.reshape(h, w),
+    [i for i in instances if i.inst_id > 0],
+  )

@@ -70,11 +70,13 @@ def _bottle(rng: np.random.Generator) -> mesh_lib.Mesh:
   y_sh = body + shoulder * s
   y_neck = np.linspace(body + shoulder, body + shoulder + neck, 4)[1:]
   top = body + shoulder + neck
-  wall = np.concatenate([
-    np.stack([r_body, ys], 1),
-    np.stack([r_sh, y_sh], 1),
-    np.stack([np.full(3, neck_r), y_neck], 1),
-  ])
+  wall = np.concatenate(
+    [
+      np.stack([r_body, ys], 1),
+      np.stack([r_sh, y_sh], 1),
+      np.stack([np.full(3, neck_r), y_neck], 1),
+    ]
+  )
   strips = [
     np.array([[0.0, 0.0], [radius - chamfer, 0.0]]),
     np.array([[radius - chamfer, 0.0], [radius, chamfer]]),
@@ -169,8 +171,9 @@ def _mug(rng: np.random.Generator) -> mesh_lib.Mesh:
     np.array([[0.0, 0.0], [radius - chamfer, 0.0]]),
     np.array([[radius - chamfer, 0.0], [radius, chamfer]]),
     np.stack([outer(t), y_wall], 1),
-    np.stack([top_r - 0.5 * thick + 0.5 * thick * np.cos(lip), height + 0.5 * thick * np.sin(lip)],
-             1),
+    np.stack(
+      [top_r - 0.5 * thick + 0.5 * thick * np.cos(lip), height + 0.5 * thick * np.sin(lip)], 1
+    ),
     np.stack([outer(t[::-1]) - thick, bottom + (height - bottom) * t[::-1]], 1),
     np.array([[outer(0.0) - thick, bottom], [0.0, bottom]]),
   ]
@@ -221,27 +224,47 @@ def _camera(rng: np.random.Generator) -> mesh_lib.Mesh:
   lens_parts = [1] * (len(profile) - 2) + [1, 2]
   lens = mesh_lib.lathe(profile, lens_parts, segments=40)
   # lathe axis +y -> +z, the lens base sunk slightly into the front face.
-  lens = mesh_lib.transform(lens, mesh_lib.rotation_x(np.pi / 2), [lens_x, lens_y, depth / 2 - 0.01])
+  lens = mesh_lib.transform(
+    lens, mesh_lib.rotation_x(np.pi / 2), [lens_x, lens_y, depth / 2 - 0.01]
+  )
   parts.append(lens)
   if rng.random() < 0.6:  # viewfinder hump above the lens (SLR style)
     vw, vh, vd = rng.uniform(0.2, 0.35), rng.uniform(0.08, 0.2), depth * rng.uniform(0.5, 0.9)
-    parts.append(mesh_lib.box([lens_x - vw / 2, height / 2 - 0.02, -vd / 2],
-                              [lens_x + vw / 2, height / 2 + vh, vd / 2], 0, 0.02))
+    parts.append(
+      mesh_lib.box(
+        [lens_x - vw / 2, height / 2 - 0.02, -vd / 2],
+        [lens_x + vw / 2, height / 2 + vh, vd / 2],
+        0,
+        0.02,
+      )
+    )
   if rng.random() < 0.7:  # hand grip on the -x side of the front face
     gw, gd = rng.uniform(0.12, 0.22), rng.uniform(0.06, 0.2)
-    parts.append(mesh_lib.box([-0.5, -height / 2, depth / 2 - 0.02],
-                              [-0.5 + gw, height / 2 * 0.85, depth / 2 + gd], 3, 0.04))
+    parts.append(
+      mesh_lib.box(
+        [-0.5, -height / 2, depth / 2 - 0.02],
+        [-0.5 + gw, height / 2 * 0.85, depth / 2 + gd],
+        3,
+        0.04,
+      )
+    )
   # Shutter button on top at +x (a short vertical cylinder).
   br, bh = rng.uniform(0.03, 0.06), rng.uniform(0.02, 0.06)
-  button = mesh_lib.lathe([np.array([[0.0, 0.0], [br, 0.0]]), np.array([[br, 0.0], [br, bh]]),
-                           np.array([[br, bh], [0.0, bh]])], [1, 1, 1], segments=16)
+  button = mesh_lib.lathe(
+    [
+      np.array([[0.0, 0.0], [br, 0.0]]),
+      np.array([[br, 0.0], [br, bh]]),
+      np.array([[br, bh], [0.0, bh]]),
+    ],
+    [1, 1, 1],
+    segments=16,
+  )
   bx = rng.uniform(0.25, 0.4)
   parts.append(mesh_lib.transform(button, np.eye(3), [bx, height / 2 - 0.01, 0.0]))
   return mesh_lib.merge(parts)
 
 
 def _laptop(rng: np.random.Generator) -> mesh_lib.Mesh:
-  width = 1.0
   depth = rng.uniform(0.62, 0.78)
   base_t = rng.uniform(0.025, 0.06)
   lid_t = rng.uniform(0.015, 0.035)
@@ -259,14 +282,22 @@ def _laptop(rng: np.random.Generator) -> mesh_lib.Mesh:
   kb_front = depth / 2 - depth * rng.uniform(0.35, 0.48)
   keyboard = slab(-0.44, 0.44, -depth / 2 + 0.04, kb_front, base_t - 0.001, base_t + 0.003, 1)
   pad_w = rng.uniform(0.2, 0.35)
-  pad = slab(-pad_w / 2, pad_w / 2, kb_front + 0.03, depth / 2 - 0.04, base_t - 0.001,
-             base_t + 0.002, 3)
+  pad = slab(
+    -pad_w / 2, pad_w / 2, kb_front + 0.03, depth / 2 - 0.04, base_t - 0.001, base_t + 0.002, 3
+  )
   # Lid closed on top of the base, screen on its underside; then opened about the hinge line
   # (y = base_t, z = -depth/2) by `angle` (rotation_x(-angle) lifts the front edge).
   lid = slab(-0.5, 0.5, -depth / 2, depth / 2, base_t, base_t + lid_t, 0, corner)
   bezel = rng.uniform(0.02, 0.06)
-  screen = slab(-0.5 + bezel, 0.5 - bezel, -depth / 2 + 1.5 * bezel, depth / 2 - bezel,
-                base_t - 0.003, base_t + 0.001, 2)
+  screen = slab(
+    -0.5 + bezel,
+    0.5 - bezel,
+    -depth / 2 + 1.5 * bezel,
+    depth / 2 - bezel,
+    base_t - 0.003,
+    base_t + 0.001,
+    2,
+  )
   hinge = np.array([0.0, base_t, -depth / 2])
   rot = mesh_lib.rotation_x(-angle)
   opened = [mesh_lib.transform(m, rot, hinge - rot @ hinge) for m in (lid, screen)]
@@ -318,4 +349,3 @@ def model_points(model: Model, count: int = 1024, oversample: int = 2) -> np.nda
   rng = np.random.default_rng(list(model.name.encode()))
   dense = mesh_lib.sample_surface(model.mesh, count * oversample, rng)
   return dense[mesh_lib.farthest_point_sample(dense, count)].astype(np.float32)
-

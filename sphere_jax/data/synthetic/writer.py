@@ -17,22 +17,23 @@ import pickle
 import cv2
 import numpy as np
 
-from sphere_jax.data.synthetic import labels, scene, shapes
+from sphere_jax.data.synthetic import labels, render, scene, shapes
 
-IMAGES_PER_SCENE = 10
 PICKLE_PROTOCOL = 4  # readable by every Python 3 the predecessors ran on
 
 
 def image_key(split: str, index: int) -> str:
   """'train/00000/0000'-style key of image `index` (the *_list.txt line), CAMERA25 naming."""
-  return f"{split}/{index // IMAGES_PER_SCENE:05d}/{index % IMAGES_PER_SCENE:04d}"
+  n = scene.IMAGES_PER_SCENE
+  return f"{split}/{index // n:05d}/{index % n:04d}"
 
 
 def encode_coord(nocs: np.ndarray, foreground: np.ndarray) -> np.ndarray:
   """(H, W, 3) uint8 BGR NOCS image from float NOCS in [0, 1] (the official encoding)."""
-  x, y, z = np.moveaxis(np.clip(nocs, 0.0, 1.0), -1, 0)
-  bgr = np.stack([1.0 - z, y, x], -1) * 255.0
-  return np.where(foreground[..., None], np.round(bgr), 0).astype(np.uint8)
+  out = np.zeros(nocs.shape, np.uint8)
+  x, y, z = np.clip(nocs[foreground], 0.0, 1.0).T
+  out[foreground] = np.round(np.stack([1.0 - z, y, x], -1) * 255.0)
+  return out
 
 
 def _imwrite(path: str, image: np.ndarray) -> None:
@@ -77,8 +78,9 @@ def segmentation_dict(annotation: labels.Annotation, key: str) -> dict:
   }
 
 
-def write_frame(root: str, split: str, index: int, frame: scene.Frame,
-                annotation: labels.Annotation) -> None:
+def write_frame(
+  root: str, split: str, index: int, frame: render.Frame, annotation: labels.Annotation
+) -> None:
   """Writes one image's files (and, for the test split, its segmentation-results pickle)."""
   key = image_key(split, index)
   prefix = os.path.join(root, "camera", key)
