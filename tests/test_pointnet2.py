@@ -1,6 +1,8 @@
 """PointNet2MSG: the paper's parameter counts, a NumPy float64 forward oracle, SO(3) invariance
 of ColorPointNet++ (and its absence with use_xyz=True), BatchNorm statistics and sharding."""
 
+import functools
+
 import hypothesis.extra.numpy as hnp
 import jax
 import jax.numpy as jnp
@@ -20,8 +22,8 @@ SMALL = dict(
   npoints=(64, 32, 16, 8),
   radii=((0.15, 0.3), (0.3, 0.45), (0.45, 0.6), (0.6, 0.9)),
   nsamples=(8, 16),
-  sa_mlps=((8, 8, 16), (16, 16, 32), (32, 32, 32), (32, 32, 64)),
-  fp_mlps=((32, 32), (32, 32), (32, 32), (64, 64)),
+  sa_mlps=((8, 16), (16, 32), (32, 32), (32, 64)),
+  fp_mlps=((32,), (32,), (32,), (64,)),
 )
 
 
@@ -46,7 +48,8 @@ def make(use_xyz, seed):
   return random_batch_norms(PointNet2MSG(3, use_xyz=use_xyz, **SMALL, rngs=nnx.Rngs(seed)), seed)
 
 
-@jax.jit
+# Unoptimised XLA: half the compile time of the default, which dominates these tests.
+@functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0})
 def forward(model, xyz, feats):
   """Features and the BatchNorm statistics after the call (updated in train mode)."""
   return model(xyz, feats), nnx.state(model, nnx.BatchStat)
@@ -187,24 +190,6 @@ def test_forward_matches_numpy_oracle(model, use_xyz, train):
   np.testing.assert_allclose(np.asarray(got), want, rtol=1e-9, atol=1e-9)
 
 
-def test_train_mode_updates_running_stats_with_torch_momentum():
-  first = COLOR.sa[0].scales[0]
-  old_mean, old_var = f64_of(first.norm[0].mean), f64_of(first.norm[0].var)
-  _, stats = forward(
-    clone(COLOR, train=True), jnp.asarray(XYZ, jnp.float32), jnp.asarray(RGB, jnp.float32)
-  )
-  # Batch statistics of the first layer's pre-activations over (B, S, k), by the NumPy oracle.
-  centres = [XYZ[b, np_fps(XYZ[b], SMALL["npoints"][0])] for b in range(B)]
-  idx = [
-    np_ball_query(XYZ[b], centres[b], SMALL["radii"][0][0], SMALL["nsamples"][0]) for b in range(B)
-  ]
-  pre = np.stack([RGB[b][idx[b]] for b in range(B)]) @ f64_of(first.dense[0].kernel)
-  mean, var = pre.mean((0, 1, 2)), pre.var((0, 1, 2))
-  new = stats["sa"][0]["scales"][0]["norm"][0]
-  np.testing.assert_allclose(new["mean"][...], 0.9 * old_mean + 0.1 * mean, rtol=1e-4, atol=1e-5)
-  np.testing.assert_allclose(new["var"][...], 0.9 * old_var + 0.1 * var, rtol=1e-4, atol=1e-5)
-
-
 # -- SO(3) invariance -------------------------------------------------------------------------
 
 
@@ -236,38 +221,54 @@ def test_pointnet2_with_xyz_is_not_rotation_invariant(q):
   assert changed.mean() > 0.5, changed.mean()
 
 
+def float32_train_forward(xyz):
+  """ColorPointNet++ in train mode, float32, on a batch sharded over the 4 virtual devices as
+  train/parallel.py does (Auto mesh axis 'data'); one compile shared by the tests below."""
+  xyz, rgb = jnp.asarray(xyz, jnp.float32), jnp.asarray(RGB, jnp.float32)
+  if len(jax.devices()) >= B:
+    mesh = jax.make_mesh((B,), ("data",), axis_types=(AxisType.Auto,))
+    shard = NamedSharding(mesh, P("data"))
+    xyz, rgb = jax.device_put(xyz, shard), jax.device_put(rgb, shard)
+  out, stats = forward(clone(COLOR, train=True), xyz, rgb)
+  return np.asarray(out), stats
+
+
 def test_colorpointnet2_float32_invariance_report():
   """In float32, distance round-off can flip FPS or ball-query ties; report how often."""
   rng = np.random.default_rng(4)
-  m = clone(COLOR, train=True)
-  rgb = jnp.asarray(RGB, jnp.float32)
-  base = np.asarray(forward(m, jnp.asarray(XYZ, jnp.float32), rgb)[0])
+  base, _ = float32_train_forward(XYZ)
   fractions = []
   for _ in range(4):
-    g = rotation(rng.normal(size=4))
-    turned = np.asarray(forward(m, jnp.asarray(XYZ @ g.T, jnp.float32), rgb)[0])
+    turned, _ = float32_train_forward(XYZ @ rotation(rng.normal(size=4)).T)
     err = np.abs(turned - base).max(-1) / np.abs(base).max()
     fractions.append(float((err > 1e-4).mean()))
   print(f"float32 ColorPointNet++: fraction of points whose features change > 1e-4: {fractions}")
   assert np.median(fractions) < 0.5  # loose: most points keep their features
 
 
-# -- global BatchNorm statistics under a sharded jit ------------------------------------------
+# -- BatchNorm: global-batch statistics under a sharded jit, PyTorch momentum -----------------
 
 
-def test_sharded_batch_gives_global_batch_norm():
-  if len(jax.devices()) < 4:
-    pytest.skip("needs 4 (virtual) devices")
-  mesh = jax.make_mesh((4,), ("data",), axis_types=(AxisType.Auto,))  # as train/parallel.py
-  shard = NamedSharding(mesh, P("data"))
-  m = clone(COLOR, train=True)
-  xyz, rgb = jnp.asarray(XYZ, jnp.float32), jnp.asarray(RGB, jnp.float32)
-  whole, _ = forward(m, xyz, rgb)
-  split, _ = forward(m, jax.device_put(xyz, shard), jax.device_put(rgb, shard))
-  np.testing.assert_allclose(np.asarray(split), np.asarray(whole), rtol=1e-4, atol=1e-4)
-  # Premise: per-device (here per-example) statistics would give different features.
+def test_sharded_train_mode_uses_global_batch_statistics():
+  if len(jax.devices()) < B:
+    pytest.skip(f"needs {B} (virtual) devices")
+  out, stats = float32_train_forward(XYZ)
+  # One example per device: the output equals the oracle normalising over the whole batch...
+  np.testing.assert_allclose(out, np_pointnet2(COLOR, XYZ, RGB, False, True), atol=1e-4)
+  # ... and per-device statistics would differ (the premise that makes the check meaningful).
   alone = np_pointnet2(COLOR, XYZ[:1], RGB[:1], False, train=True)
-  assert np.abs(alone - np.asarray(whole[:1])).max() > 1e-2
+  assert np.abs(alone - out[:1]).max() > 1e-2
+  # Running statistics: new = 0.9 old + 0.1 batch (PyTorch momentum 0.1), batch statistics of
+  # the first layer's pre-activations over (B, S, k) from the NumPy oracle.
+  first = COLOR.sa[0].scales[0]
+  centres = [XYZ[b, np_fps(XYZ[b], SMALL["npoints"][0])] for b in range(B)]
+  radius, k = SMALL["radii"][0][0], SMALL["nsamples"][0]
+  idx = [np_ball_query(XYZ[b], centres[b], radius, k) for b in range(B)]
+  pre = np.stack([RGB[b][idx[b]] for b in range(B)]) @ f64_of(first.dense[0].kernel)
+  new = stats["sa"][0]["scales"][0]["norm"][0]
+  for name, batch in (("mean", pre.mean((0, 1, 2))), ("var", pre.var((0, 1, 2)))):
+    old = f64_of(getattr(first.norm[0], name))
+    np.testing.assert_allclose(new[name][...], 0.9 * old + 0.1 * batch, rtol=1e-4, atol=1e-5)
 
 
 def test_bad_inputs_raise():

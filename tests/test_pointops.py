@@ -220,20 +220,21 @@ def test_three_nn_interpolate_matches_numpy(seed):
     np.testing.assert_allclose(
       got[b], np_three_nn_interpolate(known[b], feats[b], unknown[b]), rtol=1e-9, atol=1e-9
     )
-  np.testing.assert_allclose(got[:, N - S :], feats, atol=1e-6)
+  np.testing.assert_allclose(got[:, N - S :], feats, atol=1e-4)  # weight 1e8: a copy
 
 
 def test_three_nn_weights_by_hand_and_float32_coincidence():
   known = jnp.array([[0.0, 0, 0], [1.0, 0, 0], [0, 2.0, 0], [0, 0, 5.0]])
   feats = jnp.array([[1.0], [0.0], [0.0], [100.0]])
-  got = pointops.three_nn_interpolate(known, feats, jnp.array([[0.0, 0, 0], [0.5, 0, 0]]))
+  interp = jax.jit(pointops.three_nn_interpolate)
+  got = interp(known, feats, jnp.array([[0.0, 0, 0], [0.5, 0, 0]]))
   # Second query: d = 0.5, 0.5, sqrt(4.25) -> weights 2, 2, 1/sqrt(4.25), normalised.
   w = np.array([2.0, 2.0, 1 / np.sqrt(4.25)])
   np.testing.assert_allclose(np.asarray(got[:, 0]), [1.0, w[0] / w.sum()], rtol=1e-6)
   # Float32 far from the origin: a coincident point must still be copied (exact zero distance).
   far = _cloud(3, (S, 3)).astype(np.float32) * 0.1 + 0.5
   f = np.random.default_rng(4).normal(size=(S, 4)).astype(np.float32)
-  got = pointops.three_nn_interpolate(jnp.asarray(far), jnp.asarray(f), jnp.asarray(far))
+  got = interp(jnp.asarray(far), jnp.asarray(f), jnp.asarray(far))
   np.testing.assert_allclose(np.asarray(got), f, rtol=1e-5, atol=1e-5)
 
 
@@ -245,7 +246,8 @@ def test_three_nn_interpolate_gradients_finite_at_coincidence():
   def loss(k, f, u):
     return jnp.sum(pointops.three_nn_interpolate(k, f, u) ** 2)
 
-  grads = jax.grad(loss, argnums=(0, 1, 2))(known, feats, unknown)
+  grad = jax.jit(jax.grad(loss, argnums=(0, 1, 2)))
+  grads = grad(known, feats, unknown)
   for g in grads:
     assert np.isfinite(np.asarray(g)).all()
   # Interpolation is linear in the features, out = W f, so d sum(out^2) / df = 2 W^T W f with
@@ -253,7 +255,7 @@ def test_three_nn_interpolate_gradients_finite_at_coincidence():
   k64, f64, u64 = (np.asarray(a, np.float64) for a in (known, feats, unknown))
   w = np_three_nn_interpolate(k64, np.eye(S), u64)
   with jax.enable_x64(True):
-    gf = jax.grad(loss, argnums=1)(*(jnp.asarray(a) for a in (k64, f64, u64)))
+    gf = grad(*(jnp.asarray(a) for a in (k64, f64, u64)))[1]
   np.testing.assert_allclose(np.asarray(gf), 2 * w.T @ (w @ f64), rtol=1e-9, atol=1e-12)
 
 

@@ -129,7 +129,7 @@ def test_sixteen_pixel_rule_and_skip_reasons():
   assert sample_lib.sample_instance(empty, 32, 32, rng, skips) is None
   assert dict(skips.counts) == {"few_pixels": 1, "no_depth": 1, "empty_mask": 1}
   assert skips.total == 3
-  np.testing.assert_array_equal(skips.as_array(), [1, 1, 1])
+  np.testing.assert_array_equal(skips.as_array(), [1, 1, 1, 0])  # SKIP_REASONS order
   assert skips.examples["few_pixels"] == ["mem/0"]
 
 

@@ -25,8 +25,9 @@ NUM_TRAIN, NUM_TEST, MODELS = 4, 2, 3
 @pytest.fixture(scope="module")
 def root(tmp_path_factory):
   out = str(tmp_path_factory.mktemp("synthetic") / "one_worker")
-  dataset.generate(out, NUM_TRAIN, NUM_TEST, seed=SEED, workers=1, train_models=MODELS,
-                   val_models=2)
+  dataset.generate(
+    out, NUM_TRAIN, NUM_TEST, seed=SEED, workers=1, train_models=MODELS, val_models=2
+  )
   return out
 
 
@@ -88,10 +89,18 @@ def test_layout_and_formats(root):
       meta = [line.split() for line in f]
     ids = {int(m[0]) for m in meta}
     assert set(np.unique(mask[..., 2])) - {255} <= ids
-    for inst_id, cls_id, synset, model_id in meta:
+    for _, cls_id, synset, model_id in meta:
       assert synset == shapes.SYNSETS[int(cls_id) - 1] and model_id.startswith(f"syn{SEED}_")
-    assert set(label) >= {"class_ids", "bboxes", "scales", "sizes", "rotations", "translations",
-                          "instance_ids", "model_list"}
+    assert set(label) >= {
+      "class_ids",
+      "bboxes",
+      "scales",
+      "sizes",
+      "rotations",
+      "translations",
+      "instance_ids",
+      "model_list",
+    }
     n = len(label["instance_ids"])
     assert n >= 1
     assert label["bboxes"].dtype == np.int32 and label["bboxes"].shape == (n, 4)
@@ -128,8 +137,9 @@ def test_pose_consistency_against_files(root):
     for k, inst_id in enumerate(label["instance_ids"]):
       rows, cols = np.nonzero((mask[..., 2] == inst_id) & (depth > 0))
       p = _backproject(depth, rows, cols)
-      s, r, t = (label[key][k].astype(np.float64) for key in ("scales", "rotations",
-                                                              "translations"))
+      s, r, t = (
+        label[key][k].astype(np.float64) for key in ("scales", "rotations", "translations")
+      )
       q = s * (nocs[rows, cols] - 0.5) @ r.T + t
       err = np.median(np.linalg.norm(p - q, axis=1))
       # 8-bit NOCS: each coordinate off by <= 0.5/255, i.e. <= s sqrt(3) / 510 metres; depth
@@ -180,8 +190,9 @@ def test_nocs_lies_on_the_exported_model(root):
 
 def test_determinism_independent_of_workers(root, tmp_path):
   out = str(tmp_path / "two_workers")
-  dataset.generate(out, NUM_TRAIN, NUM_TEST, seed=SEED, workers=2, train_models=MODELS,
-                   val_models=2)
+  dataset.generate(
+    out, NUM_TRAIN, NUM_TEST, seed=SEED, workers=2, train_models=MODELS, val_models=2
+  )
 
   def digests(base):
     result = {}
@@ -197,7 +208,8 @@ def test_determinism_independent_of_workers(root, tmp_path):
   other, _, _ = dataset.render_image(SEED + 1, "train", 0, MODELS)
   with open(os.path.join(root, "camera", "train", "00000", "0000_color.png"), "rb") as f:
     assert cv2.imdecode(np.frombuffer(f.read(), np.uint8), 1)[..., ::-1].tobytes() != (
-      other.rgb.tobytes())
+      other.rgb.tobytes()
+    )
 
 
 def test_segmentation_results(root):
@@ -254,7 +266,7 @@ def test_canonical_frames_and_shape_variation():
     up = vt[0] * np.sign(vt[0][0])
     lid_angles.append(np.degrees(np.arctan2(up[0], -up[1])))
     lens = _part_vertices(camera, 1)
-    lens_lengths.append(lens[:, 2].max() - 0.5 * camera.size[2])
+    lens_lengths.append(lens[:, 2].max() - _part_vertices(camera, 0)[:, 2].max())
     neck_ratios.append(bottle.mesh.vertices[:, 0].max())
   assert np.ptp(handle_reach) > 0.05 and np.ptp(lid_angles) > 20.0
   assert np.ptp(lens_lengths) > 0.05 and np.ptp(neck_ratios) > 0.01
@@ -286,6 +298,8 @@ def test_rasteriser_matches_brute_force_and_culling():
     full = raster.rasterize(tris, raster.CAMERA25, cull_backfaces=False)
     culled = raster.rasterize(tris, raster.CAMERA25)
     np.testing.assert_array_equal(full.depth, culled.depth)
+    chunked = raster.rasterize(tris, raster.CAMERA25, chunk=997)  # many small batches
+    np.testing.assert_array_equal(chunked.depth, culled.depth)
     sil = np.isfinite(culled.depth).reshape(480, 640).astype(np.uint8)
     contours, _ = cv2.findContours(sil, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     filled = cv2.drawContours(np.zeros_like(sil), contours, -1, 1, -1)

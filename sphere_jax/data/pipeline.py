@@ -24,7 +24,8 @@ Training, per process (DESIGN.md §5, jax-notes §8):
   across processes; feed each process's batch to `jax.make_array_from_process_local_data`.
 - Checkpointing: `iter(ds)` gives a grain `DatasetIterator`; save its position with
   `ocp.args.Composite(data=grain.checkpoint.CheckpointSave(it))` and restore it into a fresh
-  iterator of the same dataset with `grain.checkpoint.CheckpointRestore(it)`.
+  iterator of the same dataset with `grain.checkpoint.CheckpointRestore(it)`. The state of a
+  multi-worker iterator holds one entry per worker: restore with the same `num_workers`.
 """
 
 from collections.abc import Sequence

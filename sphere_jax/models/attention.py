@@ -41,7 +41,9 @@ def chunked_attention(q: jax.Array, k: jax.Array, v: jax.Array, *, chunk: int = 
   only (no key is masked) and its rows are dropped.
   """
   if chunk < 1:
-    raise ValueError(f"chunked_attention: chunk={chunk} must be >= 1 (config.model.attention_chunk)")
+    raise ValueError(
+      f"chunked_attention: chunk={chunk} must be >= 1 (config.model.attention_chunk)"
+    )
   t = q.shape[0]
   num_chunks = -(-t // min(chunk, t))
   chunk = -(-t // num_chunks)

@@ -83,10 +83,10 @@ class SpherePose(nnx.Module):
         f"config.model.point_backbone={cfg.point_backbone!r}: "
         "choose one of colorpointnet2, pointnet2, none"
       )
-    self.point_backbone = None
+    point_backbone = None
     if cfg.point_backbone != "none":
       p = cfg.pointnet2
-      self.point_backbone = PointNet2MSG(
+      point_backbone = PointNet2MSG(
         3,
         use_xyz=cfg.point_backbone == "pointnet2",
         npoints=tuple(p.npoints),
@@ -97,6 +97,7 @@ class SpherePose(nnx.Module):
         rngs=rngs,
       )
       in_dim += p.fp_mlps[0][-1]
+    self.point_backbone = point_backbone
     if in_dim == 0:
       raise ValueError("config.model: every point feature is switched off (rgb, radius, ...)")
 

@@ -128,7 +128,7 @@ class TSNet(nnx.Module):
       points: (B, N, 3) points in metres, centred at their centroid.
       rgb: (B, N, 3) colours in [0, 1].
       category: (B,) int 0-based class ids; an id outside [0, num_classes) gives a NaN size
-        (`take_along_axis` fill mode) rather than another class's size.
+        rather than another class's size.
 
     Returns:
       TSOutput(translation (B, 3) relative to the centroid, size (B, 3) absolute box dims).
@@ -144,5 +144,9 @@ class TSNet(nnx.Module):
     translation = jnp.mean(self.translation_head(x) + points, axis=1)
     # Channel c * 3 + j is class c, axis j (the reference's reshape(B, n_cls, 3, N)).
     per_class = self.size_head(x).reshape(*x.shape[:2], self.num_classes, 3).mean(axis=1)
-    size = jnp.take_along_axis(per_class, category[:, None, None], axis=1, mode="fill")[:, 0]
+    # Out-of-range ids (negative ones included, which would otherwise wrap) index past the end,
+    # where the fill mode gives NaN.
+    valid = (category >= 0) & (category < self.num_classes)
+    index = jnp.where(valid, category, self.num_classes)[:, None, None]
+    size = jnp.take_along_axis(per_class, index, axis=1, mode="fill")[:, 0]
     return TSOutput(translation, size)

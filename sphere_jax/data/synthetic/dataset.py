@@ -18,6 +18,7 @@ import pickle
 from collections.abc import Iterable
 from typing import NamedTuple
 
+import cv2
 import numpy as np
 
 from sphere_jax.data.synthetic import labels, raster, render, scene, shapes, writer
@@ -62,10 +63,14 @@ def _image_task(args) -> ImageSummary:
   )
 
 
-def _model_task(args) -> tuple[str, np.ndarray]:
+def _model_task(args) -> tuple[str, bytes]:
   seed, split, category, index = args
   model = scene.get_model(seed, split, category, index)
-  return model.name, shapes.model_points(model)
+  return model.name, shapes.model_points(model).tobytes()
+
+
+def _init_worker() -> None:
+  cv2.setNumThreads(1)  # one process per core already; OpenCV's own threads would oversubscribe
 
 
 def _map(pool, fn, tasks: list) -> Iterable:
@@ -113,10 +118,17 @@ def generate(
     for i in range(n_images)
   ]
   # spawn, not fork: callers (train.py) may have JAX's threads running.
-  pool = multiprocessing.get_context("spawn").Pool(workers) if workers > 1 else None
+  pool = None
+  if workers > 1:
+    pool = multiprocessing.get_context("spawn").Pool(workers, initializer=_init_worker)
   with pool or contextlib.nullcontext():
     for split, tasks in model_tasks.items():
-      points = dict(_map(pool, _model_task, tasks))
+      # Points travel as raw bytes: arrays unpickled from a worker carry a non-canonical dtype
+      # object, which would change the pickle's bytes with the worker count.
+      points = {
+        k: np.frombuffer(v, np.float32).reshape(-1, 3).copy()
+        for k, v in _map(pool, _model_task, tasks)
+      }
       with open(os.path.join(out, "obj_models", f"camera_{split}.pkl"), "wb") as f:
         pickle.dump(points, f, protocol=writer.PICKLE_PROTOCOL)
     summaries = []

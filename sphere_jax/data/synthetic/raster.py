@@ -165,15 +165,3 @@ def perspective_weights(
   row = (pixel // camera.width).astype(np.float64)
   w = (a * col[:, None] + b * row[:, None] + c) / z
   return w / w.sum(1, keepdims=True)
-
-
-def plane_depth(rays: np.ndarray, normal: np.ndarray, offset: float) -> np.ndarray:
-  """(N,) depth z at which each ray z * ray meets the plane normal . p = offset (inf if never)."""
-  return plane_depth_from(rays @ normal, offset)
-
-
-def plane_depth_from(denom: np.ndarray, offset: float) -> np.ndarray:
-  """`plane_depth` given denom = rays @ normal (planes sharing a normal share it)."""
-  with np.errstate(divide="ignore", invalid="ignore"):
-    z = offset / denom
-  return np.where((np.abs(denom) > 1e-12) & (z > _NEAR), z, np.inf)

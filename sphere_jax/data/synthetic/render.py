@@ -7,6 +7,7 @@ depth is ray-cast per pixel and their texture is a homography warp of a per-scen
 (cv2.warpPerspective), the cheapest way to texture a plane with filtering.
 """
 
+import functools
 from typing import NamedTuple
 
 import cv2
@@ -18,6 +19,22 @@ MAX_RANGE = 5.0  # metres; farther surfaces read as invalid depth (0)
 FLOOR_DROP = 0.72  # metres from the table top down to the floor
 TEXEL = 0.0025  # metres per table texture pixel
 SHADOW_STEP = 4  # contact shadows are evaluated on a grid this many texels apart
+
+
+@functools.cache
+def _noise_bank() -> np.ndarray:
+  """Pixel noise (Gaussian, 2 levels of 255, plus the 0.5 of rounding) drawn once per process
+  from a fixed seed; each image reads it at a random offset, far cheaper than fresh draws."""
+  bank = np.random.default_rng(1234).standard_normal(1 << 22, dtype=np.float32) * 2.0
+  bank += 0.5
+  bank.setflags(write=False)
+  return bank
+
+
+def _sensor_noise(rng: np.random.Generator, shape) -> np.ndarray:
+  size = int(np.prod(shape))
+  start = int(rng.integers(0, len(_noise_bank()) - size))
+  return _noise_bank()[start : start + size].reshape(shape)
 
 
 class Instance(NamedTuple):
@@ -115,8 +132,8 @@ def _contact_shadow(instances, view: View, table: appearance.TableLook, shape) -
   return shade
 
 
-def _background(instances, view, table, tex, camera, z_table_finite):
-  """(H * W, 3) float32 shaded table/floor colour and (H * W,) bool on-table mask."""
+def _background(instances, view, table, tex, camera, gain_scale):
+  """(H * W, 3) float32 shaded table/floor colour (times `gain_scale`) and the on-table alpha."""
   h, w = camera.height, camera.width
   m = _plane_homography(camera, view, 0.0, table.half_extent)
   flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
@@ -129,16 +146,17 @@ def _background(instances, view, table, tex, camera, z_table_finite):
   shadow = cv2.warpPerspective(
     shadow_grid, to_grid @ m, (w, h), flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=1.0
   ).reshape(-1)
-  on_table = z_table_finite & (warped[:, 3] >= 128)
   light = view.light
-  up_c = view.r_wc[:, 1]
-  diffuse = light.ambient + max(float(up_c @ light.direction), 0.0) * light.color
-  gain = (diffuse / 255.0).astype(np.float32)
-  # Texture colour in the table, floor colour outside (alpha blends the two along the edge).
-  rgb = warped[:, :3] * shadow[:, None]
-  rgb += (255 - warped[:, 3:]).astype(np.float32) * table.floor.astype(np.float32)
-  rgb *= gain
-  return rgb, on_table
+  diffuse = light.ambient + max(float(view.r_wc[:, 1] @ light.direction), 0.0) * light.color
+  gain = (diffuse * (gain_scale / 255.0)).astype(np.float32)
+  rgb = warped[:, :3] * (shadow[:, None] * gain)
+  # Floor colour outside the table; alpha blends the two along the (filtered) table edge.
+  alpha = warped[:, 3]
+  edge = np.nonzero(alpha < 255)[0]
+  rgb[edge] += (255 - alpha[edge, None]).astype(np.float32) * (table.floor * gain).astype(
+    np.float32
+  )
+  return rgb, alpha
 
 
 def render(
@@ -177,25 +195,25 @@ def render(
   tris = verts[faces]
   vis = raster.rasterize(tris, camera)
 
-  # Both planes share the normal up_c, so one dot product per pixel gives both depths.
+  # Both planes share the normal up_c, so one division per pixel gives both depths: the camera
+  # is above them, so a ray meets them (z > 0) iff it points down (denom < 0).
   up_c = view.r_wc[:, 1]
-  denom = rays @ up_c
   with np.errstate(divide="ignore"):
-    inv = np.where(denom < -1e-9, -1.0 / denom, np.inf)  # the camera is above both planes
-  z_table = view.eye[1] * inv
-  z_floor = (FLOOR_DROP + view.eye[1]) * inv
-  rgb, on_table = _background(instances, view, table, texture, camera, np.isfinite(z_table))
-  z_bg = np.where(on_table, z_table, z_floor)
+    inv = -1.0 / (rays @ up_c)
+  exposure = np.float32(rng.uniform(0.85, 1.2) * 255.0)
+  rgb, alpha = _background(instances, view, table, texture, camera, exposure)
+  on_table = alpha >= 128
+  z_bg = inv * np.where(on_table, view.eye[1], FLOOR_DROP + view.eye[1])
+  z_bg[~(z_bg > 0)] = np.inf  # rays at or above the horizon
   obj = vis.depth < z_bg
-  z = np.where(obj, vis.depth, z_bg)
-  depth = np.where(z < MAX_RANGE, z, 0.0)
-  miss = ~obj & ~np.isfinite(z_bg)
-  rgb[miss] = np.array([0.55, 0.58, 0.62], np.float32)
+  z = np.minimum(vis.depth, z_bg)
+  miss = np.isinf(z)
+  rgb[miss] = np.array([0.55, 0.58, 0.62], np.float32) * exposure
 
   mask = np.full(h * w, 255, np.uint8)
   nocs = np.zeros((h * w, 3))
   part = np.full(h * w, -1, np.int8)
-  facing = np.abs(denom) / np.linalg.norm(rays, axis=1) if depth_noise else None
+  facing = np.abs(1.0 / inv) / np.linalg.norm(rays, axis=1) if depth_noise else None
   dark = np.zeros(h * w, bool)
 
   pix = np.nonzero(obj)[0]
@@ -212,7 +230,7 @@ def render(
     p, pt, parts = pix[sel], point[sel], part_of[sel]
     v = (pt - inst.translation) @ inst.rotation / inst.scale  # R^T (p - t) / s
     albedo = appearance.object_albedo(inst.look, parts, v)
-    rgb[p] = appearance.shade(
+    rgb[p] = exposure * appearance.shade(
       albedo, normal[sel], pt, view.light, inst.look.specular[parts], inst.look.shininess[parts]
     )
     if facing is not None:
@@ -223,17 +241,14 @@ def render(
       part[p] = parts
       dark[p] = inst.look.dark_glossy[parts]
 
-  rgb *= np.float32(rng.uniform(0.85, 1.2) * 255.0)  # exposure
-  sensor = rng.standard_normal(rgb.shape, dtype=np.float32)
-  sensor *= np.float32(2.0)
-  rgb += sensor
-  rgb += np.float32(0.5)
+  rgb += _sensor_noise(rng, rgb.shape)
   rgb = np.clip(rgb, 0.0, 255.0, out=rgb).astype(np.uint8)
+  depth = np.where(z < MAX_RANGE, z, 0.0)
   if depth_noise:
     depth = noise.corrupt_depth(
       depth.reshape(h, w), facing.reshape(h, w), dark.reshape(h, w), rng
     ).reshape(-1)
-  depth_mm = np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16)
+  depth_mm = np.clip(depth * 1000.0 + 0.5, 0, 65535).astype(np.uint16)
   return Frame(
     rgb.reshape(h, w, 3),
     depth_mm.reshape(h, w),

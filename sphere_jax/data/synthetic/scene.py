@@ -139,8 +139,8 @@ def sample_frame(
   azimuth = rng.uniform(0, 2 * np.pi)
   # Close enough that the group roughly fills the view (some truncation is fine), and biased to
   # close views so that objects get REAL275-like pixel sizes.
-  d_min = min(max(0.5, 0.55 * extent / np.tan(np.deg2rad(22))), 1.5)
-  distance = d_min + (1.5 - d_min) * rng.random() ** 2
+  d_min = min(max(0.5, 0.45 * extent / np.tan(np.deg2rad(22))), 1.5)
+  distance = d_min + (1.5 - d_min) * rng.random() ** 2.5
   eye = target + distance * np.array(
     [np.cos(elevation) * np.sin(azimuth), np.sin(elevation), np.cos(elevation) * np.cos(azimuth)]
   )

@@ -1,0 +1,89 @@
+"""Throughput of the synthetic dataset generator.
+
+  .venv/bin/python benchmarks/bench_synthetic.py [--train 200] [--test 20] [--workers 2]
+
+Generates a small dataset into a temporary folder (deleted afterwards) with the requested
+workers, printing images/s as it goes, then the projected wall time of the default set
+(config data.synthetic: 2000 train + 100 test) and of 5000 images, plus a single-process
+breakdown of one image's cost (render, labels, files).
+"""
+
+import argparse
+import shutil
+import sys
+import tempfile
+import time
+
+from sphere_jax.data.synthetic import dataset, labels, scene, writer
+
+
+def _stage_breakdown(seed: int, count: int) -> None:
+  out = tempfile.mkdtemp(prefix="bench_synthetic_stages_")
+  try:
+    dataset.render_image(seed, "train", 0, 50)  # warm the caches (models, table texture)
+    totals = {"render": 0.0, "labels": 0.0, "files": 0.0}
+    for index in range(1, count + 1):
+      t0 = time.perf_counter()
+      frame = scene.sample_frame(seed, "train", index, 50)
+      t1 = time.perf_counter()
+      annotation = labels.annotate(frame)
+      t2 = time.perf_counter()
+      writer.write_frame(out, "train", index, frame, annotation)
+      t3 = time.perf_counter()
+      totals["render"] += t1 - t0
+      totals["labels"] += t2 - t1
+      totals["files"] += t3 - t2
+    parts = ", ".join(f"{k} {1e3 * v / count:.0f} ms" for k, v in totals.items())
+    print(f"one process, per image: {parts} (total {1e3 * sum(totals.values()) / count:.0f} ms)")
+  finally:
+    shutil.rmtree(out, ignore_errors=True)
+
+
+def main() -> None:
+  parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  parser.add_argument("--train", type=int, default=200)
+  parser.add_argument("--test", type=int, default=20)
+  parser.add_argument("--workers", type=int, default=2)
+  parser.add_argument("--seed", type=int, default=0)
+  parser.add_argument("--depth-noise", action="store_true")
+  args = parser.parse_args()
+
+  out = tempfile.mkdtemp(prefix="bench_synthetic_")
+  total = args.train + args.test
+  start = time.perf_counter()
+  first = {}
+
+  def progress(done, _):
+    now = time.perf_counter()
+    first.setdefault("t", now)  # the first image marks the end of start-up and model export
+    if done % 20 == 0 or done == total:
+      rate = (done - 1) / max(now - first["t"], 1e-9)
+      print(f"\r  {done}/{total} images, {rate:.1f} images/s", end="", file=sys.stderr, flush=True)
+
+  try:
+    dataset.generate(
+      out,
+      args.train,
+      args.test,
+      seed=args.seed,
+      depth_noise=args.depth_noise,
+      workers=args.workers,
+      progress=progress,
+    )
+  finally:
+    wall = time.perf_counter() - start
+    shutil.rmtree(out, ignore_errors=True)
+  print(file=sys.stderr)
+  setup = first["t"] - start
+  rate = (total - 1) / max(wall - setup, 1e-9)
+  print(
+    f"{total} images with {args.workers} workers in {wall:.1f} s: {rate:.1f} images/s "
+    f"after {setup:.1f} s of start-up (pool spawn + 360 model point clouds)"
+  )
+  for n in (2100, 5000):
+    print(f"projected for {n} images: {setup + n / rate:.0f} s ({(setup + n / rate) / 60:.1f} min)")
+  _stage_breakdown(args.seed, 10)
+
+
+if __name__ == "__main__":
+  main()

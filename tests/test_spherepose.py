@@ -1,0 +1,133 @@
+"""The assembled SpherePose model: parameter budget, forward contract, a smoke training run."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+from flax import nnx
+
+from sphere_jax import losses
+from sphere_jax.config import default_config
+from sphere_jax.geometry import rotations
+from sphere_jax.models.spherepose import FROZEN, TRAINABLE, PoseModel, SpherePose, count_params
+
+
+def _abstract(cfg):
+  return nnx.eval_shape(lambda: PoseModel(cfg, rngs=nnx.Rngs(params=0, dropout=1)))
+
+
+@pytest.mark.parametrize("layers, paper_millions", [(2, 25.7), (4, 26.1), (6, 26.5), (8, 26.9)])
+def test_parameter_budget_matches_paper_table_fps(layers, paper_millions):
+  cfg = default_config().model
+  cfg.num_layers = layers
+  model = _abstract(cfg)
+  total = count_params(model)
+  assert abs(total / 1e6 - paper_millions) < 0.15, total
+  # The pieces the paper's tables name exactly.
+  assert count_params(model.rotation.point_backbone) == 1_389_664  # ColorPointNet++
+  assert count_params(model.rotation.image_backbone) == 22_056_576  # DINOv2 ViT-S/14
+  # Only DINOv2 is frozen.
+  assert count_params(model, FROZEN) == 22_056_576
+  assert count_params(model, TRAINABLE) == total - 22_056_576
+
+
+def test_pointnet2_ablation_parameter_count():
+  cfg = default_config().model
+  cfg.point_backbone = "pointnet2"
+  assert count_params(_abstract(cfg).rotation.point_backbone) == 1_391_104
+
+
+def _inputs(rng, b, n, crop):
+  points = rng.normal(size=(b, n, 3)).astype(np.float32)
+  points *= (0.3 / np.linalg.norm(points, axis=-1, keepdims=True)) * rng.uniform(0.3, 1, (b, n, 1))
+  rgb = rng.uniform(size=(b, n, 3)).astype(np.float32)
+  pixel = rng.integers(0, crop * crop, size=(b, n)).astype(np.int32)
+  image = rng.integers(0, 256, size=(b, crop, crop, 3)).astype(np.uint8)
+  category = rng.integers(0, 6, size=(b,)).astype(np.int32)
+  return points, rgb, pixel, image, category
+
+
+def test_forward_contract_and_batch_independence():
+  """Paper shapes (N = 2048, nside 8 -> M = 768, C = 128); DINOv2 depth cut to 1 for CI time."""
+  cfg = default_config().model
+  cfg.dinov2.depth = 1
+  cfg.num_layers = 2
+  model = PoseModel(cfg, rngs=nnx.Rngs(params=0, dropout=1))
+  model.eval()
+  graphdef, state = nnx.split(model)
+
+  @jax.jit
+  def forward(state, points, rgb, pixel, image, category):
+    m = nnx.merge(graphdef, state)
+    centroid = points.mean(axis=1, keepdims=True)
+    t, s = m.ts(points - centroid, rgb, category)
+    return m.rotation(points, rgb, pixel, image), t, s
+
+  args = _inputs(np.random.default_rng(0), 8, 2048, cfg.crop_size)
+  nocs, t, s = forward(state, *args)
+  assert nocs.shape == (8, 768, 3) and t.shape == (8, 3) and s.shape == (8, 3)
+  np.testing.assert_allclose(np.linalg.norm(nocs, axis=-1), 1.0, atol=1e-5)
+  assert np.all(np.isfinite(t)) and np.all(np.isfinite(s))
+  # Inference-mode BatchNorm: instance 3 alone gives what it gives inside the batch.
+  alone = forward(state, *(a[3:4] for a in args))
+  for full, single in zip((nocs, t, s), alone):
+    np.testing.assert_allclose(np.asarray(full)[3:4], np.asarray(single), atol=2e-5)
+
+
+def _asymmetric_shape(rng, n):
+  """An L-shaped bracket with a knob: no rotational symmetry, so every rotation is visible."""
+  a = rng.uniform([-0.3, -0.05, -0.05], [0.3, 0.05, 0.05], (n // 2, 3))
+  b = rng.uniform([-0.3, 0.05, -0.05], [-0.2, 0.35, 0.05], (n // 3, 3))
+  c = rng.uniform([0.1, -0.05, 0.05], [0.2, 0.05, 0.2], (n - n // 2 - n // 3, 3))
+  return np.concatenate([a, b, c]).astype(np.float32)
+
+
+# Equirectangular cells are very unequal (tiny at the poles) and this grid learns slower: in
+# 50 steps it reaches ~0.57x of the initial error here, not 0.5x (see the closing note).
+@pytest.mark.parametrize(
+  "grid, factor", [("healpix", 0.5), ("equirectangular", 0.6), ("super_fibonacci", 0.5)]
+)
+def test_smoke_training_halves_anchor_error(grid, factor):
+  cfg = default_config().model
+  cfg.update(
+    grid=grid, nside=2, equirect_shape=(3, 8), fibonacci_cells=48, image_features="none",
+    point_backbone="none", width=64, num_layers=2, num_heads=4,
+  )
+  rng = np.random.default_rng(0)
+  shape = _asymmetric_shape(rng, 256)
+  b = 4
+  rots = np.stack([rotations.random_rotation(k) for k in jax.random.split(jax.random.key(1), b)])
+  points = jnp.asarray(np.einsum("bij,nj->bni", rots, shape))
+  # Colour by object coordinates, as a textured object would look: RGB is SO(3)-invariant.
+  rgb = jnp.asarray(np.broadcast_to(np.clip(shape + 0.5, 0, 1), points.shape))
+  pixel = jnp.zeros(points.shape[:2], jnp.int32)
+  image = jnp.zeros((b, cfg.crop_size, cfg.crop_size, 3), jnp.uint8)
+
+  model = SpherePose(cfg, rngs=nnx.Rngs(0))
+  graphdef, params, rest = nnx.split(model, nnx.Param, ...)
+  target = jnp.einsum("mi,bij->bmj", model.anchors, rots)  # O_gt = R^T A
+  loss_fn = jax.vmap(losses.get("hyperbolic_l2"))
+  optimizer = optax.adam(3e-3)
+
+  def anchor_error(params):
+    nocs = nnx.merge(graphdef, params, rest)(points, rgb, pixel, image)
+    return jnp.mean(jnp.linalg.norm(nocs - target, axis=-1)), nocs
+
+  @functools.partial(jax.jit, donate_argnums=(0, 1))
+  def step(params, opt_state):
+    def loss(p):
+      return jnp.mean(loss_fn(anchor_error(p)[1], target))
+
+    grads = jax.grad(loss)(params)
+    updates, opt_state = optimizer.update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state
+
+  before = float(jax.jit(anchor_error)(params)[0])
+  opt_state = optimizer.init(params)
+  for _ in range(50):
+    params, opt_state = step(params, opt_state)
+  after = float(jax.jit(anchor_error)(params)[0])
+  assert after <= factor * before, (before, after)

@@ -1,0 +1,241 @@
+"""The tiny training setup shared by the training tests, and their subprocess entry point.
+
+As a module (imported by tests/test_train_*.py, test_checkpoint_resume.py, test_inference.py):
+  tiny_config(root, workdir)   default_config() shrunk to compile in seconds on a 2-core CPU
+  shrink_tsnet()               a 1-level t/s network (the config does not size it)
+  synthetic_root(base)         the tiny synthetic dataset, generated once per process
+  write_config_file(...)       a --config file for train.py that returns tiny_config
+  subprocess_env(...)          the environment of a worker subprocess (devices, compile cache)
+
+As a script (the subprocess tests):
+  python tests/train_worker.py train --config FILE --workdir DIR [--resume] [--slow_after K]
+      train.py's own main() with the small t/s network; --slow_after K sleeps before every
+      step after the K-th (a deterministic window in which the test can SIGKILL the run).
+  python tests/train_worker.py distributed CONFIG_FILE WORKDIR PORT PROCESS_ID OUT_NPZ
+      one process of a 2-process run on 127.0.0.1 (gloo collectives, SPHERE_JAX_* variables):
+      `loop.train`, then this process's copy of the parameters into OUT_NPZ.
+"""
+
+import functools
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+TESTS_DIR = os.path.dirname(os.path.abspath(__file__))
+REPO_ROOT = os.path.dirname(TESTS_DIR)
+if REPO_ROOT not in sys.path:
+  sys.path.insert(0, REPO_ROOT)
+
+# The synthetic set every test trains on: 8 train and 4 test images, seed 0.
+NUM_TRAIN, NUM_TEST, DATA_SEED = 8, 4, 0
+# The t/s network of the tests: one set-abstraction level (the paper's has four).
+TSNET_TABLE = dict(npoints=(32,), nsamples=(8,), sa_mlps=((16,),), fp_mlps=((16,),))
+
+
+def tiny_config(root: str, workdir: str = "", **train_overrides):
+  """`default_config()` with every size cut for test speed (nside 2: 48 cells, N = 128)."""
+  from sphere_jax.config import default_config
+
+  c = default_config()
+  c.workdir = workdir
+  c.data.name = "synthetic"
+  c.data.root = root
+  c.data.num_points = 128
+  c.data.num_workers = 0  # decode in the main process: no spawned grain workers
+  c.data.synthetic.num_train = NUM_TRAIN
+  c.data.synthetic.num_test = NUM_TEST
+  c.data.synthetic.seed = DATA_SEED
+  m = c.model
+  m.nside = 2
+  m.image_features = "none"
+  m.width = 32
+  m.num_layers = 1
+  m.num_heads = 2
+  m.crop_size = 32
+  m.pointnet2.npoints = (32,)
+  m.pointnet2.radii = ((0.2,),)
+  m.pointnet2.nsamples = (8,)
+  m.pointnet2.sa_mlps = ((16,),)
+  m.pointnet2.fp_mlps = ((16,),)
+  m.tsnet.radii = ((0.04,),)
+  t = c.train
+  t.batch_size = 8
+  t.num_steps = 8
+  t.warmup_steps = 4
+  t.log_every = 2
+  t.checkpoint_every = 4
+  t.keep_checkpoints = 3
+  c.eval.batch_size = 4
+  c.eval.ransac_hypotheses = 16
+  for key, value in train_overrides.items():
+    t[key] = value
+  return c
+
+
+def shrink_tsnet() -> None:
+  """Builds PoseModel's t/s network with TSNET_TABLE (its size is not a config field)."""
+  from sphere_jax.models import spherepose, tsnet
+
+  if not isinstance(spherepose.TSNet, functools.partial):
+    spherepose.TSNet = functools.partial(tsnet.TSNet, **TSNET_TABLE)
+
+
+@functools.cache
+def synthetic_root(base: str | None = None) -> str:
+  """Generates the tiny synthetic set once per process (under `base`, default a temp dir)."""
+  root = os.path.join(base or tempfile.mkdtemp(prefix="sphere_jax_syn_"), "synthetic")
+  subprocess.run(
+    [
+      sys.executable,
+      "-m",
+      "sphere_jax.data.synthetic",
+      *("--out", root, "--train", str(NUM_TRAIN), "--test", str(NUM_TEST)),
+      *("--seed", str(DATA_SEED), "--workers", "1", "--train-models", "2", "--val-models", "2"),
+    ],
+    check=True,
+    capture_output=True,
+    cwd=REPO_ROOT,
+  )
+  return root
+
+
+@functools.cache
+def tiny_setup(root: str):
+  """(config, ModelDef, initial TrainState, optimizer) of tiny_config(root), built once."""
+  from sphere_jax.train import state as state_lib
+
+  shrink_tsnet()
+  config = tiny_config(root)
+  model_def, state, optimizer = state_lib.create_train_state(config, state_lib.build_model(config))
+  return config, model_def, state, optimizer
+
+
+@functools.cache
+def tiny_step(root: str, num_devices: int):
+  """(mesh over the first `num_devices` devices, jitted train step without donation)."""
+  import jax
+
+  from sphere_jax.train import parallel
+  from sphere_jax.train import step as step_lib
+
+  config, model_def, _, optimizer = tiny_setup(root)
+  mesh = parallel.make_mesh(jax.devices()[:num_devices])
+  return mesh, step_lib.make_train_step(model_def, optimizer, config, donate=False)
+
+
+@functools.cache
+def pipeline_batches(root: str, count: int, shard_index: int = 0, shard_count: int = 1):
+  """The first `count` batches (NumPy) that process `shard_index` of `shard_count` reads."""
+  from sphere_jax.data import datasets
+
+  config = tiny_config(root)
+  batch_size = config.train.batch_size // shard_count
+  it = iter(
+    datasets.train_dataset(
+      config, batch_size=batch_size, shard_index=shard_index, shard_count=shard_count
+    )
+  )
+  return tuple(next(it) for _ in range(count))
+
+
+def write_config_file(path: str, root: str, workdir: str = "", **train_overrides) -> str:
+  """A config file for `--config` whose get_config() is tiny_config(root, ...)."""
+  with open(path, "w") as f:
+    f.write(
+      f"import sys\nsys.path.insert(0, {TESTS_DIR!r})\nimport train_worker\n\n\n"
+      "def get_config():\n"
+      f"  return train_worker.tiny_config({root!r}, {workdir!r}, **{train_overrides!r})\n"
+    )
+  return path
+
+
+def subprocess_env(cache_dir: str, num_devices: int = 4, **extra: str) -> dict[str, str]:
+  """Environment of a worker: CPU devices and a compilation cache the workers share.
+
+  The persistent cache lets the runs of one test reuse a single compile; an executable
+  loaded from it is the one compiled, so bitwise comparisons between runs stay valid.
+  """
+  env = dict(os.environ)
+  env.update(
+    JAX_PLATFORMS="cpu",
+    JAX_NUM_CPU_DEVICES=str(num_devices),
+    JAX_COMPILATION_CACHE_DIR=cache_dir,
+    JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+    JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
+    PYTHONPATH=os.pathsep.join([REPO_ROOT, env.get("PYTHONPATH", "")]).rstrip(os.pathsep),
+    PYTHONUNBUFFERED="1",
+  )
+  env.update(extra)
+  return env
+
+
+def _load_config(path: str):
+  import importlib.util
+
+  spec = importlib.util.spec_from_file_location("tiny_config_file", path)
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  return module.get_config()
+
+
+def _run_train(argv: list[str]) -> None:
+  from absl import app, flags
+
+  import train as train_cli  # the repository's train.py: defines --config/--workdir/--resume
+
+  slow_after = flags.DEFINE_integer("slow_after", None, "Sleep before each step after the K-th.")
+
+  def main(args):
+    shrink_tsnet()
+    if slow_after.value is not None:
+      from sphere_jax.train import loop
+
+      calls = [0]
+      shard_batch = loop.parallel.shard_batch
+
+      def slow_shard_batch(batch, mesh):
+        calls[0] += 1
+        if calls[0] > slow_after.value:
+          time.sleep(2.0)
+        return shard_batch(batch, mesh)
+
+      loop.parallel.shard_batch = slow_shard_batch
+    train_cli.main(args)
+
+  app.run(main, argv=[os.path.join(REPO_ROOT, "train.py"), *argv])
+
+
+def _run_distributed(config_file: str, workdir: str, port: str, process_id: str, out: str):
+  import jax
+
+  jax.config.update("jax_cpu_collectives_implementation", "gloo")
+  os.environ.update(
+    SPHERE_JAX_COORDINATOR=f"127.0.0.1:{port}",
+    SPHERE_JAX_NUM_PROCESSES="2",
+    SPHERE_JAX_PROCESS_ID=process_id,
+  )
+  import numpy as np
+
+  from sphere_jax.train import loop
+
+  shrink_tsnet()
+  state = loop.train(_load_config(config_file), workdir, progress=False)
+  leaves = jax.tree_util.tree_leaves_with_path(state.params)
+  np.savez(
+    out,
+    process_count=jax.process_count(),
+    device_count=jax.device_count(),
+    **{jax.tree_util.keystr(k): np.asarray(v.addressable_data(0)) for k, v in leaves},
+  )
+
+
+if __name__ == "__main__":
+  mode, rest = sys.argv[1], sys.argv[2:]
+  if mode == "train":
+    _run_train(rest)
+  elif mode == "distributed":
+    _run_distributed(*rest)
+  else:
+    raise SystemExit(f"unknown mode {mode!r}: train | distributed")
