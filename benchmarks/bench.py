@@ -218,6 +218,8 @@ def main(argv=None):
   batch = args.batch or config.train.batch_size
   steps = args.steps
   what = [w for w in args.what.split(",") if w]
+  if args.quick and args.what == parser.get_default("what"):
+    what.remove("scaling")  # a full train-step compile per point: --what scaling asks for it
   if bad := set(what) - set(PARTS):
     parser.error(f"--what: unknown {sorted(bad)}; choose from {PARTS}")
   points = [int(v) for v in args.points.split(",")]
@@ -226,7 +228,7 @@ def main(argv=None):
   if args.quick:
     config = parts.quick_config(config)
     batch, steps = min(batch, 2), min(steps, 2)
-    points, nsides, attn_nsides = [256, 512], [2, 4], [4, 8, 16]
+    points, nsides, attn_nsides = [256, 512], [2, 4], [4, 8]
 
   results = {
     "config": args.config,

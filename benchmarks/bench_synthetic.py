@@ -22,6 +22,7 @@ def _stage_breakdown(seed: int, count: int) -> None:
   try:
     dataset.render_image(seed, "train", 0, 50)  # warm the caches (models, table texture)
     totals = {"render": 0.0, "labels": 0.0, "files": 0.0}
+    cpu = time.process_time()
     for index in range(1, count + 1):
       t0 = time.perf_counter()
       frame = scene.sample_frame(seed, "train", index, 50)
@@ -33,8 +34,13 @@ def _stage_breakdown(seed: int, count: int) -> None:
       totals["render"] += t1 - t0
       totals["labels"] += t2 - t1
       totals["files"] += t3 - t2
+    cpu = (time.process_time() - cpu) / count
     parts = ", ".join(f"{k} {1e3 * v / count:.0f} ms" for k, v in totals.items())
-    print(f"one process, per image: {parts} (total {1e3 * sum(totals.values()) / count:.0f} ms)")
+    print(
+      f"one process, per image: {parts} (wall {1e3 * sum(totals.values()) / count:.0f} ms, "
+      f"CPU {1e3 * cpu:.0f} ms)"
+    )
+    print(f"so with 2 otherwise idle cores: ~{2 / cpu:.0f} images/s (the machine's load decides)")
   finally:
     shutil.rmtree(out, ignore_errors=True)
 

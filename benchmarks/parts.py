@@ -215,7 +215,7 @@ def attention_memory(config, batch_size, nsides, quick, fake_batch) -> dict:
         out["encoder_step_s"][name][nside] = _timed(
           lambda c=compiled, s=state, x=x: jax.block_until_ready(c(*s, x)), 1
         )
-  for nside in nsides[-2:]:
+  for nside in [] if quick else nsides[-2:]:
     c = config.copy_and_resolve_references()
     c.model.nside = nside
     c.model.attention = "chunked"

@@ -5,12 +5,17 @@ Run (what `python train.py` with no arguments does, then the evaluation):
   python evaluate.py --workdir workdirs/synthetic
 
 Differences from the paper config (configs/real275.py), all for CPU time: fewer points and
-cells (N = 1024, nside 4 -> M = 192), a narrower 2-layer encoder, a smaller ColorPointNet++
-table and no DINOv2 (random ViT weights carry no information and no pretrained weights ship
-with the project).
+cells (N = 512, nside 4 -> M = 192), a narrower 2-layer encoder, no ColorPointNet++ (its
+quarter-width table is kept for `--config.model.point_backbone=colorpointnet2`), a
+quarter-width t/s net, and no DINOv2 (random ViT weights carry no
+information, and no pretrained weights ship with the project). Training samples come from
+record shards written once after generation, so no PNG is decoded per step.
 """
 
 from sphere_jax.config import default_config
+
+SMALL_SA = ((8, 8, 16), (16, 16, 32), (32, 32, 64), (64, 64, 128))
+SMALL_FP = ((64, 64), (64, 64), (64, 64), (128, 128))
 
 
 def get_config():
@@ -18,22 +23,34 @@ def get_config():
   c.workdir = "workdirs/synthetic"
   c.data.name = "synthetic"
   c.data.root = "data/synthetic"
-  c.data.num_points = 1024
+  c.data.records = "data/synthetic_records"
+  c.data.num_points = 512
   c.data.synthetic.num_train = 1200
   c.data.synthetic.num_test = 100
 
   m = c.model
   m.nside = 4
   m.image_features = "none"
+  # ColorPointNet++ costs ~60% of a CPU step even at quarter width; the paper's ablation
+  # (Table ablation_feat_point) loses 2.3 points of 5deg2cm without it.
+  m.point_backbone = "none"
   m.width = 64
   m.num_layers = 2
   m.num_heads = 4
-  m.pointnet2.npoints = (256, 128, 64, 32)
-  m.pointnet2.nsamples = (8, 16)
+  for net in (m.pointnet2, m.tsnet):
+    net.npoints = (128, 64, 32, 16)
+    net.nsamples = (8, 16)
+    net.sa_mlps = SMALL_SA
+    net.fp_mlps = SMALL_FP
+
+  # Without image features the crop only feeds nothing but the pixel remap: keep it tiny, and
+  # skip colour jitter (half the CPU cost of a training sample).
+  m.crop_size = 32
+  c.augment.color_jitter = (0.0, 0.0, 0.0, 0.0)
 
   t = c.train
   t.batch_size = 16
-  t.num_steps = 3000
+  t.num_steps = 2400
   t.warmup_steps = 200
   t.log_every = 50
   t.checkpoint_every = 500

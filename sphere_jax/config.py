@@ -71,7 +71,11 @@ def model_config() -> ml_collections.ConfigDict:
 
   # Translation/size network (VI-Net's PointNet++ in metres, features [xyz, rgb]).
   m.tsnet = ml_collections.ConfigDict()
+  m.tsnet.npoints = (512, 256, 128, 64)
   m.tsnet.radii = ((0.01, 0.02), (0.02, 0.04), (0.04, 0.08), (0.08, 0.16))
+  m.tsnet.nsamples = (16, 32)
+  m.tsnet.sa_mlps = ((16, 16, 32), (32, 32, 64), (64, 64, 128), (128, 128, 256))
+  m.tsnet.fp_mlps = ((256, 256), (256, 256), (256, 256), (512, 512))
   m.tsnet.dropout = 0.2
   return m
 
@@ -89,6 +93,7 @@ def default_config() -> ml_collections.ConfigDict:
   c.data.num_points = 2048
   c.data.num_workers = 2
   c.data.mix_ratio = (3, 1)  # CAMERA : REAL for real275 training
+  c.data.records = ""  # per-instance record shards (sphere_jax.data.records); '' = decode PNGs
   c.data.fill_holes = False  # REAL depth hole filling (predecessors' fill_missing)
   c.data.use_composed_depth = True  # CAMERA composed depth when present
   c.data.test_masks = "gt"  # gt | mrcnn (segmentation_results masks)

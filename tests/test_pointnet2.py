@@ -34,7 +34,7 @@ def count(module, kind):
 def random_batch_norms(model, seed):
   """Random BatchNorm affine parameters and running statistics (not the init's 1/0/0/1)."""
   rng = np.random.default_rng(seed)
-  for _, m in model.iter_modules():
+  for _, m in nnx.iter_modules(model):
     if isinstance(m, nnx.BatchNorm):
       c = m.scale.shape[0]
       m.scale[...] = jnp.asarray(rng.uniform(0.5, 1.5, c), jnp.float32)

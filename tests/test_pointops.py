@@ -204,6 +204,8 @@ def test_group_gathers_rows():
   idx = np.random.default_rng(0).integers(0, N, (S, K))
   got = pointops.group(jnp.asarray(values), jnp.asarray(idx, jnp.int32))
   np.testing.assert_array_equal(np.asarray(got), values[idx])
+  bad = pointops.group(jnp.asarray(values), jnp.array([[0, N]], jnp.int32))
+  assert np.isnan(np.asarray(bad[0, 1])).all() and not np.isnan(np.asarray(bad[0, 0])).any()
 
 
 @settings(max_examples=6, deadline=None)

@@ -93,8 +93,15 @@ def _asymmetric_shape(rng, n):
 def test_smoke_training_halves_anchor_error(grid, factor):
   cfg = default_config().model
   cfg.update(
-    grid=grid, nside=2, equirect_shape=(3, 8), fibonacci_cells=48, image_features="none",
-    point_backbone="none", width=64, num_layers=2, num_heads=4,
+    grid=grid,
+    nside=2,
+    equirect_shape=(3, 8),
+    fibonacci_cells=48,
+    image_features="none",
+    point_backbone="none",
+    width=64,
+    num_layers=2,
+    num_heads=4,
   )
   rng = np.random.default_rng(0)
   shape = _asymmetric_shape(rng, 256)

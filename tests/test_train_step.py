@@ -58,11 +58,12 @@ def test_normalize_for_rotation_matches_numpy():
   points = rng.normal(size=(2, 5, 3)).astype(np.float32)
   t, s = rng.normal(size=(2, 3)), rng.uniform(0.1, 0.3, size=(2, 3))
   dt, ds = rng.uniform(-0.02, 0.02, size=(2, 3)), rng.uniform(0.8, 1.2, size=2)
-  got = step_lib.normalize_for_rotation(*(jnp.asarray(a, jnp.float32) for a in (points, t, s)),
-                                        jnp.asarray(dt, jnp.float32), jnp.asarray(ds, jnp.float32))
-  want = np.stack(
-    [(points[b] - t[b] - dt[b]) / np.linalg.norm(s[b]) * ds[b] for b in range(2)]
+  got = step_lib.normalize_for_rotation(
+    *(jnp.asarray(a, jnp.float32) for a in (points, t, s)),
+    jnp.asarray(dt, jnp.float32),
+    jnp.asarray(ds, jnp.float32),
   )
+  want = np.stack([(points[b] - t[b] - dt[b]) / np.linalg.norm(s[b]) * ds[b] for b in range(2)])
   np.testing.assert_allclose(np.asarray(got), want, rtol=1e-5, atol=1e-6)
   # The NOCS target of anchor a is R^T a (paper eq. 7).
   rot = np.linalg.qr(rng.normal(size=(2, 3, 3)))[0]

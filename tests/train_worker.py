@@ -2,18 +2,17 @@
 
 As a module (imported by tests/test_train_*.py, test_checkpoint_resume.py, test_inference.py):
   tiny_config(root, workdir)   default_config() shrunk to compile in seconds on a 2-core CPU
-  shrink_tsnet()               a 1-level t/s network (the config does not size it)
   synthetic_root(base)         the tiny synthetic dataset, generated once per process
   write_config_file(...)       a --config file for train.py that returns tiny_config
   subprocess_env(...)          the environment of a worker subprocess (devices, compile cache)
 
 As a script (the subprocess tests):
   python tests/train_worker.py train --config FILE --workdir DIR [--resume] [--slow_after K]
-      train.py's own main() with the small t/s network; --slow_after K sleeps before every
-      step after the K-th (a deterministic window in which the test can SIGKILL the run).
-  python tests/train_worker.py distributed CONFIG_FILE WORKDIR PORT PROCESS_ID OUT_NPZ
+      train.py's own main(); --slow_after K sleeps before every step after the K-th (a
+      deterministic window in which the test can SIGKILL the run).
+  python tests/train_worker.py distributed CONFIG_FILE WORKDIR PORT PROCESS_ID OUT_NPZ STEPS
       one process of a 2-process run on 127.0.0.1 (gloo collectives, SPHERE_JAX_* variables):
-      `loop.train`, then this process's copy of the parameters into OUT_NPZ.
+      `loop.train` for STEPS steps, then this process's copy of the parameters into OUT_NPZ.
 """
 
 import functools
@@ -30,8 +29,6 @@ if REPO_ROOT not in sys.path:
 
 # The synthetic set every test trains on: 8 train and 4 test images, seed 0.
 NUM_TRAIN, NUM_TEST, DATA_SEED = 8, 4, 0
-# The t/s network of the tests: one set-abstraction level (the paper's has four).
-TSNET_TABLE = dict(npoints=(32,), nsamples=(8,), sa_mlps=((16,),), fp_mlps=((16,),))
 
 
 def tiny_config(root: str, workdir: str = "", **train_overrides):
@@ -54,12 +51,17 @@ def tiny_config(root: str, workdir: str = "", **train_overrides):
   m.num_layers = 1
   m.num_heads = 2
   m.crop_size = 32
+  # Both PointNet++ get one set-abstraction level (the paper's have four).
   m.pointnet2.npoints = (32,)
   m.pointnet2.radii = ((0.2,),)
   m.pointnet2.nsamples = (8,)
   m.pointnet2.sa_mlps = ((16,),)
   m.pointnet2.fp_mlps = ((16,),)
+  m.tsnet.npoints = (32,)
   m.tsnet.radii = ((0.04,),)
+  m.tsnet.nsamples = (8,)
+  m.tsnet.sa_mlps = ((16,),)
+  m.tsnet.fp_mlps = ((16,),)
   t = c.train
   t.batch_size = 8
   t.num_steps = 8
@@ -72,14 +74,6 @@ def tiny_config(root: str, workdir: str = "", **train_overrides):
   for key, value in train_overrides.items():
     t[key] = value
   return c
-
-
-def shrink_tsnet() -> None:
-  """Builds PoseModel's t/s network with TSNET_TABLE (its size is not a config field)."""
-  from sphere_jax.models import spherepose, tsnet
-
-  if not isinstance(spherepose.TSNet, functools.partial):
-    spherepose.TSNet = functools.partial(tsnet.TSNet, **TSNET_TABLE)
 
 
 @functools.cache
@@ -106,7 +100,6 @@ def tiny_setup(root: str):
   """(config, ModelDef, initial TrainState, optimizer) of tiny_config(root), built once."""
   from sphere_jax.train import state as state_lib
 
-  shrink_tsnet()
   config = tiny_config(root)
   model_def, state, optimizer = state_lib.create_train_state(config, state_lib.build_model(config))
   return config, model_def, state, optimizer
@@ -171,6 +164,31 @@ def subprocess_env(cache_dir: str, num_devices: int = 4, **extra: str) -> dict[s
   return env
 
 
+def run_train(base: str, workdir: str, *flags: str, timeout: float = 400) -> None:
+  """Runs the `train` mode to completion (config and compile cache under `base`)."""
+  config_file = os.path.join(base, "tiny_config.py")
+  if not os.path.exists(config_file):
+    write_config_file(config_file, synthetic_root(base))
+  done = subprocess.run(
+    [sys.executable, __file__, "train", "--config", config_file, "--workdir", workdir, *flags],
+    env=subprocess_env(os.path.join(base, "compile_cache")),
+    capture_output=True,
+    text=True,
+    timeout=timeout,
+    cwd=base,
+  )
+  if done.returncode:
+    raise RuntimeError(f"train_worker train {workdir} failed:\n{done.stdout}\n{done.stderr}")
+
+
+@functools.cache
+def trained_workdir(base: str) -> str:
+  """A workdir of the whole tiny run (8 steps, checkpoints 4 and 8), trained once."""
+  workdir = os.path.join(base, "trained")
+  run_train(base, workdir)
+  return workdir
+
+
 def _load_config(path: str):
   import importlib.util
 
@@ -188,7 +206,6 @@ def _run_train(argv: list[str]) -> None:
   slow_after = flags.DEFINE_integer("slow_after", None, "Sleep before each step after the K-th.")
 
   def main(args):
-    shrink_tsnet()
     if slow_after.value is not None:
       from sphere_jax.train import loop
 
@@ -207,7 +224,9 @@ def _run_train(argv: list[str]) -> None:
   app.run(main, argv=[os.path.join(REPO_ROOT, "train.py"), *argv])
 
 
-def _run_distributed(config_file: str, workdir: str, port: str, process_id: str, out: str):
+def _run_distributed(
+  config_file: str, workdir: str, port: str, process_id: str, out: str, steps: str
+) -> None:
   import jax
 
   jax.config.update("jax_cpu_collectives_implementation", "gloo")
@@ -220,8 +239,7 @@ def _run_distributed(config_file: str, workdir: str, port: str, process_id: str,
 
   from sphere_jax.train import loop
 
-  shrink_tsnet()
-  state = loop.train(_load_config(config_file), workdir, progress=False)
+  state = loop.train(_load_config(config_file), workdir, stop_after=int(steps), progress=False)
   leaves = jax.tree_util.tree_leaves_with_path(state.params)
   np.savez(
     out,

@@ -32,7 +32,13 @@ def categories(config: ml_collections.ConfigDict) -> tuple[str, ...]:
 
 
 def prepare(config: ml_collections.ConfigDict) -> None:
-  """Makes sure the data a config reads is there: generates the synthetic set if absent.
+  """Makes sure the data a config reads is there: the synthetic set, then its record shards."""
+  _prepare_images(config)
+  _prepare_records(config)
+
+
+def _prepare_images(config: ml_collections.ConfigDict) -> None:
+  """Generates the synthetic set if absent; checks that a real dataset's root exists.
 
   A finished generation leaves `synthetic_info.json`; a folder without it (an interrupted run)
   is generated again. A finished folder of other sizes is an error, never overwritten.
@@ -48,7 +54,8 @@ def prepare(config: ml_collections.ConfigDict) -> None:
   if os.path.exists(info_path):
     with open(info_path) as f:
       info = json.load(f)
-    found = (info.get("num_train"), info.get("num_test"), info.get("seed"))
+    counts = info.get("num_images", {})
+    found = (counts.get("train"), counts.get("val"), info.get("seed"))
     if found != (syn.num_train, syn.num_test, syn.seed):
       raise ValueError(
         f"{config.data.root} holds a synthetic set with (train, test, seed) = {found}, but "
@@ -77,8 +84,30 @@ def prepare(config: ml_collections.ConfigDict) -> None:
   subprocess.run(command, check=True)
 
 
+def _prepare_records(config: ml_collections.ConfigDict) -> None:
+  """Writes the training record shards of a config once (`records_info.json` marks done)."""
+  out = config.data.records
+  if not out or os.path.exists(os.path.join(out, "records_info.json")):
+    return
+  from sphere_jax.data import records
+
+  print(f"writing training record shards into {out} ...", flush=True)
+  sources, _ = _png_train_sources(config)
+  if len(sources) != 1:
+    raise ValueError("config.data.records supports single-source datasets only")
+  records.write_records(sources[0], out)
+
+
 def train_sources(config: ml_collections.ConfigDict):
-  """(sources, weights) of the training stream."""
+  """(sources, weights) of the training stream: record shards when configured, else PNGs."""
+  if config.data.records:
+    from sphere_jax.data import records
+
+    return [records.RecordSource(config.data.records)], None
+  return _png_train_sources(config)
+
+
+def _png_train_sources(config: ml_collections.ConfigDict):
   d = config.data
   name = _check_name(config)
   if name in ("synthetic", "camera25"):

@@ -10,14 +10,14 @@ These replace the CUDA ops of the PointNet++ code that VI-Net and SpherePose bui
 * 3-NN interpolation weights by 1 / (d + 1e-8) with Euclidean d, normalised to sum 1.
 
 Everything is brute force over dense distance matrices (about 2k points per object: brute force
-with `lax.top_k` beats trees, jax-notes §5). Static sizes (`n`, `k`) are Python ints. Callers
-`jax.vmap` over the batch.
+beats trees, jax-notes §5). Static sizes (`n`, `k`) are Python ints. Callers `jax.vmap` over the
+batch.
 
 Pooling. PointNet++ max-pools the grouped neighbours of each centre. Because ball query pads a
 short neighbourhood with copies of its first hit, a plain `max` over the fixed k axis already
-equals the max over the true, variable-size neighbourhood, so no mask and no segment op is
-needed: `jax.ops.segment_max` over S*k rows would compute the same result through a scatter,
-which is slower on CPU and GPU (jax-notes §5) and has a worse backward pass.
+equals the max over the true, variable-size neighbourhood (and never sees a non-neighbour), so
+no mask and no segment op is needed: `jax.ops.segment_max` over the S * k rows would compute
+the same result through a scatter, which is the slow path on GPU (jax-notes §5).
 """
 
 import jax
@@ -40,8 +40,8 @@ def pairwise_sq_dists(x: jax.Array, y: jax.Array) -> jax.Array:
 
   Computed as |x|^2 + |y|^2 - 2 x.y (one matmul) and clamped at 0, since cancellation can make
   the expansion slightly negative for coincident points. The matmul runs at HIGHEST precision:
-  at the DEFAULT precision GPUs use TF32 (about 1e-3 relative error), which on |x|^2 ~ 0.25
-  would swamp the 1e-4 squared radius of the first ball query.
+  at DEFAULT precision XLA may use TF32 on NVIDIA GPUs (about 1e-3 relative error), which on
+  |x|^2 ~ 0.25 would swamp the 1e-4 squared radius of the first ball query.
 
   Args:
     x: (N, 3) points.
@@ -109,7 +109,8 @@ def ball_query_from_sq_dists(sq_dists: jax.Array, radius: float, k: int) -> jax.
   The j-th hit of a row (0-based) is the first index where the running hit count reaches j + 1,
   found by binary search in the (non-decreasing) cumulative count. This is linear in N and
   sort-free; on CPU at N = 2048, S = 512, k = 16 and 32 it matched or beat (by up to 30%) the
-  equivalent `-top_k(-where(hit, index, N), k)`. Slots beyond the number of hits come out as N
+  equivalent `-top_k(-where(hit, index, N), k)`, for about 1 s more XLA compile time per
+  PointNet++ (eight queries). Slots beyond the number of hits come out as N
   and are replaced by the first hit, or by 0 when there is no hit (the CUDA buffer is
   zero-initialised).
 
@@ -187,13 +188,14 @@ def group(values: jax.Array, idx: jax.Array) -> jax.Array:
     idx: (S, k) integer indices into the N points.
 
   Returns:
-    (S, k, C) grouped values; the gradient scatters back to `values`.
+    (S, k, C) grouped values (NaN for an out-of-range index, never a clamped neighbour); the
+    gradient scatters back to `values`.
   """
   if values.ndim != 2 or idx.ndim != 2:
     raise ValueError(
       f"pointops.group: need values (N, C), idx (S, k); got {values.shape}, {idx.shape}"
     )
-  return jnp.take(values, idx, axis=0, mode="clip")
+  return jnp.take(values, idx, axis=0, mode="fill")
 
 
 def _safe_sqrt(x: jax.Array) -> jax.Array:

@@ -21,6 +21,7 @@ variance with the unbiased batch variance, flax with the biased one (a factor n 
 n = B * S * k, i.e. below 1e-4 here). Train/eval mode: `model.train()` / `model.eval()`.
 """
 
+import functools
 from collections.abc import Sequence
 
 import jax
@@ -45,6 +46,8 @@ class ConvBNReLU(nnx.Module):
         for a, b in zip(dims[:-1], dims[1:])
       ]
     )
+    # Two-pass variance (as PyTorch): E[x^2] - E[x]^2 cancels badly on post-ReLU inputs whose
+    # mean is large against their spread.
     self.norm = nnx.List(
       [
         nnx.BatchNorm(b, momentum=0.9, epsilon=1e-5, use_fast_variance=False, rngs=rngs)
@@ -87,15 +90,16 @@ class SetAbstractionMSG(nnx.Module):
 
   def __call__(self, xyz: jax.Array, features: jax.Array) -> tuple[jax.Array, jax.Array]:
     """xyz: (B, N, 3), features: (B, N, C) -> centres (B, npoint, 3), (B, npoint, out)."""
-    sample = jax.vmap(
-      lambda p: pointops.farthest_point_sample(p, self.npoint, skip_sq_norm=self.fps_skip_sq_norm)
+    sample = functools.partial(
+      pointops.farthest_point_sample, n=self.npoint, skip_sq_norm=self.fps_skip_sq_norm
     )
-    centres = jnp.take_along_axis(xyz, sample(xyz)[..., None], axis=1)  # (B, S, 3)
+    centres = jnp.take_along_axis(xyz, jax.vmap(sample)(xyz)[..., None], axis=1)  # (B, S, 3)
     # One distance matrix per level, shared by both radii (the centres are the same).
     sq_dists = jax.vmap(pointops.pairwise_sq_dists)(centres, xyz)  # (B, S, N)
     pooled = []
     for radius, k, mlp in zip(self.radii, self.nsamples, self.scales):
-      idx = jax.vmap(lambda d, r=radius, k=k: pointops.ball_query_from_sq_dists(d, r, k))(sq_dists)
+      query = functools.partial(pointops.ball_query_from_sq_dists, radius=radius, k=k)
+      idx = jax.vmap(query)(sq_dists)  # (B, S, k)
       grouped = jax.vmap(pointops.group)(features, idx)  # (B, S, k, C)
       if self.use_xyz:
         # Reference QueryAndGroup order: [relative xyz, features]; offsets not divided by r.

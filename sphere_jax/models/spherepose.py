@@ -167,10 +167,15 @@ class PoseModel(nnx.Module):
 
   def __init__(self, cfg: ml_collections.ConfigDict, *, rngs: nnx.Rngs):
     self.rotation = SpherePose(cfg, rngs=rngs)
+    t = cfg.tsnet
     self.ts = TSNet(
       cfg.num_classes,
-      radii=tuple(tuple(r) for r in cfg.tsnet.radii),
-      dropout=cfg.tsnet.dropout,
+      radii=tuple(tuple(r) for r in t.radii),
+      dropout=t.dropout,
+      npoints=tuple(t.npoints),
+      nsamples=tuple(t.nsamples),
+      sa_mlps=tuple(tuple(m) for m in t.sa_mlps),
+      fp_mlps=tuple(tuple(m) for m in t.fp_mlps),
       rngs=rngs,
     )
 

@@ -22,10 +22,14 @@ def main(argv: list[str] | None = None) -> None:
   parser.add_argument("--val-models", type=int, default=10, help="models per category, val")
   args = parser.parse_args(argv)
   start = time.time()
+  first = []
 
   def progress(done, total):
+    now = time.time()
+    if not first:
+      first.append(now)  # start-up (worker spawn, model export) ends with the first image
     if done == total or done % 50 == 0:
-      rate = done / max(time.time() - start, 1e-9)
+      rate = (done - 1) / max(now - first[0], 1e-9)
       print(f"\r{done}/{total} images, {rate:.1f} images/s", end="", file=sys.stderr, flush=True)
 
   info = generate(

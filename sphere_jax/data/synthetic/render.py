@@ -23,9 +23,11 @@ SHADOW_STEP = 4  # contact shadows are evaluated on a grid this many texels apar
 
 @functools.cache
 def _noise_bank() -> np.ndarray:
-  """Pixel noise (Gaussian, 2 levels of 255, plus the 0.5 of rounding) drawn once per process
-  from a fixed seed; each image reads it at a random offset, far cheaper than fresh draws."""
-  bank = np.random.default_rng(1234).standard_normal(1 << 22, dtype=np.float32) * 2.0
+  """Pixel noise (Gaussian, 1 level of 255, plus the 0.5 of rounding) drawn once per process
+  from a fixed seed; each image reads it at a random offset, far cheaper than fresh draws.
+  (Mild on purpose: stronger noise makes the colour PNGs much larger, 230 / 390 / 450 KB at
+  sigma 0 / 1 / 2, for little realism.)"""
+  bank = np.random.default_rng(1234).standard_normal(1 << 22, dtype=np.float32)
   bank += 0.5
   bank.setflags(write=False)
   return bank

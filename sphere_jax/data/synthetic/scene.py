@@ -32,20 +32,26 @@ def scene_table(seed: int, split: str, scene_id: int):
   return look, render.table_texture(look)
 
 
-def _distractor(rng: np.random.Generator) -> mesh_lib.Mesh:
-  kind = rng.integers(0, 3)
+NUM_DISTRACTORS = 24  # distinct distractor primitives (boxes, cylinders, balls)
+
+
+@functools.cache
+def get_distractor(index: int) -> shapes.Model:
+  """Distractor primitive `index` (cached: building meshes per image would cost more)."""
+  rng = np.random.default_rng([4, index])
+  kind = index % 3
   if kind == 0:
     half = rng.uniform(0.3, 1.0, 3)
-    return mesh_lib.box(-half, half, 0, rng.uniform(0.0, 0.2))
-  if kind == 1:
+    mesh = mesh_lib.box(-half, half, 0, rng.uniform(0.0, 0.2))
+  elif kind == 1:
     r, h = rng.uniform(0.3, 0.8), rng.uniform(0.5, 2.0)
-    return mesh_lib.lathe(
-      [np.array([[0, 0], [r, 0]]), np.array([[r, 0], [r, h]]), np.array([[r, h], [0, h]])],
-      [0, 0, 0],
-      segments=24,
-    )
-  ang = np.linspace(-np.pi / 2, np.pi / 2, 12)
-  return mesh_lib.lathe([np.stack([np.cos(ang), np.sin(ang)], 1)], [0], segments=24)
+    strips = [np.array([[0, 0], [r, 0]]), np.array([[r, 0], [r, h]]), np.array([[r, h], [0, h]])]
+    mesh = mesh_lib.lathe(strips, [0, 0, 0], segments=24)
+  else:
+    ang = np.linspace(-np.pi / 2, np.pi / 2, 12)
+    mesh = mesh_lib.lathe([np.stack([np.cos(ang), np.sin(ang)], 1)], [0], segments=24)
+  mesh, size = shapes.normalise(mesh)
+  return shapes.Model(f"distractor_{index}", -1, mesh, mesh_lib.vertex_normals(mesh), size)
 
 
 def _orientation(rng: np.random.Generator, category: int) -> np.ndarray:
@@ -114,8 +120,7 @@ def sample_frame(
     ids.append(len(ids) + 1)
   num_objects = len(ids)
   for _ in range(rng.choice(3, p=[0.5, 0.3, 0.2])):
-    m, size = shapes.normalise(_distractor(rng))
-    models.append(shapes.Model("distractor", -1, m, mesh_lib.vertex_normals(m), size))
+    models.append(get_distractor(int(rng.integers(0, NUM_DISTRACTORS))))
     scales.append(rng.uniform(0.05, 0.2))
     rot_w.append(mesh_lib.rotation_y(rng.uniform(0, 2 * np.pi)))
     look = appearance.sample_look(0, rng)

@@ -1,0 +1,168 @@
+"""Tests of sphere_jax/train/checkpoint.py and loop.py: SIGKILL + resume, the non-finite stop.
+
+The resume test runs train.py's main() in subprocesses (tests/train_worker.py), kills one run
+with SIGKILL once its step-4 checkpoint is on disk, resumes it with --resume and compares it
+with an uninterrupted run of the same 8 steps. The compilation cache the runs share makes them
+execute the same executable, so the comparison is bitwise.
+"""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import jax
+import numpy as np
+import pytest
+import train_worker
+
+from sphere_jax.train import checkpoint as ckpt_lib
+from sphere_jax.train import loop, parallel
+
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory):
+  base = str(tmp_path_factory.getbasetemp())
+  train_worker.synthetic_root(base)
+  return base
+
+
+def _restore(root: str, workdir: str, step: int):
+  """The TrainState of `workdir`'s checkpoint `step`, replicated on the 4 devices."""
+  _, _, state, _ = train_worker.tiny_setup(root)
+  abstract = ckpt_lib.abstract_like(state, parallel.replicated(parallel.make_mesh()))
+  checkpointer = ckpt_lib.Checkpointer(
+    os.path.join(workdir, "checkpoints"), every=1, keep=3, with_data=False
+  )
+  try:
+    return jax.device_get(checkpointer.restore(abstract, step=step))
+  finally:
+    checkpointer.close()
+
+
+def _assert_bitwise(got, want, what: str) -> None:
+  paths_got = jax.tree_util.tree_leaves_with_path(got)
+  leaves_want = jax.tree.leaves(want)
+  assert len(paths_got) == len(leaves_want)
+  for (path, a), b in zip(paths_got, leaves_want):
+    assert a.dtype == b.dtype and a.shape == b.shape
+    assert np.array_equal(a, b), f"{what}: resumed != uninterrupted at {jax.tree_util.keystr(path)}"
+
+
+def _losses(workdir: str) -> dict[int, dict[str, float]]:
+  with open(os.path.join(workdir, "metrics.jsonl")) as f:
+    records = [json.loads(line) for line in f]
+  keys = ("loss", "corr", "t", "s", "grad_norm", "learning_rate")
+  return {r["step"]: {k: r[k] for k in keys} for r in records}
+
+
+def test_sigkill_and_resume_is_bitwise_identical(base, tmp_path):
+  root = train_worker.synthetic_root(base)
+  full = train_worker.trained_workdir(base)
+  killed = str(tmp_path / "killed")
+  config_file = os.path.join(base, "tiny_config.py")
+  # Steps after the 4th sleep 2 s each, so the kill lands mid-run, after checkpoint 4.
+  proc = subprocess.Popen(
+    [sys.executable, train_worker.__file__, "train", "--config", config_file,
+     "--workdir", killed, "--slow_after", "4"],
+    env=train_worker.subprocess_env(os.path.join(base, "compile_cache")),
+    stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=base,
+  )  # fmt: skip
+  ckpt_dir = os.path.join(killed, "checkpoints")
+  deadline = time.monotonic() + 400
+  try:
+    # Orbax renames a finished checkpoint's temporary directory to "4": once "4" exists,
+    # the checkpoint is complete.
+    while not os.path.isdir(os.path.join(ckpt_dir, "4")):
+      assert proc.poll() is None, proc.communicate()[0][-4000:]
+      assert time.monotonic() < deadline, "no checkpoint 4 within 400 s"
+      time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+  finally:
+    if proc.poll() is None:
+      proc.kill()
+    proc.communicate()
+  assert proc.returncode == -signal.SIGKILL
+  assert sorted(d for d in os.listdir(ckpt_dir) if d.isdigit()) == ["4"]
+
+  # The uninterrupted run went on stepping (donating its state) while checkpoint 4 was
+  # written in the background; the killed run slept. Both wrote the same checkpoint.
+  _assert_bitwise(_restore(root, killed, 4), _restore(root, full, 4), "checkpoint 4")
+  # The data iterator's position is saved with the state.
+  data_state = os.path.join(ckpt_dir, "4", "data", "process_0-of-1.json")
+  assert os.path.getsize(data_state) > 0
+
+  train_worker.run_train(base, killed, "--resume")
+
+  resumed, uninterrupted = _restore(root, killed, 8), _restore(root, full, 8)
+  assert int(resumed.step) == 8
+  _assert_bitwise(resumed, uninterrupted, "step 8")
+  # The log of the resumed run is the uninterrupted one (minus the timing).
+  assert _losses(killed) == _losses(full)
+  assert sorted(_losses(full)) == [2, 4, 6, 8]
+
+
+def test_run_writes_config_metrics_and_curves(base):
+  workdir = train_worker.trained_workdir(base)
+  config = ckpt_lib.read_config(workdir)
+  want = train_worker.tiny_config(train_worker.synthetic_root(base))
+  assert config.model.width == want.model.width and config.train.num_steps == 8
+  assert list(config.model.pointnet2.npoints) == list(want.model.pointnet2.npoints)
+  assert [list(m) for m in config.model.tsnet.fp_mlps] == [[16]]
+  with open(os.path.join(workdir, "metrics.jsonl")) as f:
+    records = [json.loads(line) for line in f]
+  assert [r["step"] for r in records] == [2, 4, 6, 8]
+  for key in ("loss", "corr", "t", "s", "nocs_angle_deg", "grad_norm", "learning_rate"):
+    assert all(np.isfinite(r[key]) for r in records), key
+  # The logged rate is the schedule at the window's last step (VI-Net: 0.001 -> 1 warm-up
+  # over 4 steps, times the cosine over 8).
+  lr = lambda it: (
+    1e-3 * (0.001 + 0.999 * it / 4 if it < 4 else 1.0) * 0.5 * (1 + np.cos(np.pi * it / 8))
+  )
+  for r in records:
+    np.testing.assert_allclose(r["learning_rate"], lr(r["step"] - 1), rtol=1e-5)
+  with open(os.path.join(workdir, "curves.png"), "rb") as f:
+    assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+  assert sorted(d for d in os.listdir(os.path.join(workdir, "checkpoints")) if d.isdigit()) == [
+    "4",
+    "8",
+  ]
+
+
+def test_non_finite_loss_stops_the_run_and_keeps_the_last_good_checkpoint(
+  base, tmp_path, monkeypatch
+):
+  root = train_worker.synthetic_root(base)
+  config = train_worker.tiny_config(root, log_every=1, checkpoint_every=2)
+  shard_batch = parallel.shard_batch
+  calls = []
+
+  def poisoned_shard_batch(batch, mesh):
+    # The 4th batch (step 3) gets a class id outside [0, 6): the t/s network's size gather
+    # returns NaN for it, so only the size loss is non-finite.
+    if len(calls) == 3:
+      category = batch.category.copy()
+      category[5] = 99
+      batch = batch._replace(category=category)
+    calls.append(1)
+    return shard_batch(batch, mesh)
+
+  monkeypatch.setattr(loop.parallel, "shard_batch", poisoned_shard_batch)
+  workdir = str(tmp_path / "nan")
+  with pytest.raises(loop.NonFiniteLossError, match=r"non-finite s loss at step 3") as info:
+    loop.train(config, workdir, progress=False)
+  assert (info.value.step, info.value.terms, info.value.checkpoint_step) == (3, ["s"], 2)
+  assert "the last good checkpoint is step 2" in str(info.value)
+  assert len(calls) == 4  # the run stopped at the first check after the bad step
+  steps = sorted(d for d in os.listdir(os.path.join(workdir, "checkpoints")) if d.isdigit())
+  assert steps == ["2"]
+  state = _restore(root, workdir, 2)
+  assert int(state.step) == 2 and int(state.first_bad_step) == -1
+  for leaf in jax.tree.leaves((state.params, state.batch_stats, state.opt_state)):
+    assert np.all(np.isfinite(leaf))
+  _, _, init, _ = train_worker.tiny_setup(root)
+  assert not np.array_equal(
+    jax.tree.leaves(state.params)[0], np.asarray(jax.tree.leaves(init.params)[0])
+  )

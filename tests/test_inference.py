@@ -1,0 +1,148 @@
+"""Tests of sphere_jax/inference.py: checkpoint loading, predict(), and its pose plumbing."""
+
+import itertools
+import os
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import train_worker
+
+from sphere_jax import inference
+from sphere_jax.data import datasets
+from sphere_jax.models.spherepose import model_grid
+
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory):
+  base = str(tmp_path_factory.getbasetemp())
+  train_worker.synthetic_root(base)
+  return base
+
+
+def _is_rotation(r: np.ndarray) -> bool:
+  return np.allclose(r @ r.T, np.eye(3), atol=1e-4) and np.isclose(np.linalg.det(r), 1, atol=1e-4)
+
+
+def test_predictor_from_checkpoint_predicts_poses(base):
+  workdir = train_worker.trained_workdir(base)
+  predictor = inference.Predictor.from_checkpoint(workdir)
+  assert predictor.config.model.width == 32  # the workdir's own config.json
+  image = datasets.test_source(predictor.config)[0]
+  masks = np.concatenate([image.masks, np.zeros((1, *image.depth.shape), bool)])
+  masks[-1, :3, :4] = True  # 12 pixels: too few for a pose
+  class_ids = np.concatenate([image.class_ids, [0]])
+  poses = predictor.predict(image.rgb, image.depth, image.intrinsics, masks, class_ids)
+  assert len(poses) == len(masks) and poses[-1] is None
+  m = model_grid(predictor.config.model).num_cells
+  for j, pose in enumerate(poses[:-1]):
+    assert pose is not None, f"mask {j}"
+    assert _is_rotation(pose.rotation)
+    assert pose.translation.shape == pose.size.shape == (3,)
+    assert pose.nocs.shape == (m, 3) and 0 <= pose.inlier_ratio <= 1
+    assert np.all(np.isfinite(pose.translation)) and np.all(np.isfinite(pose.size))
+    # The translation is the centroid of the masked points plus the t/s net's offset (the
+    # untrained net moves it by centimetres, not metres).
+    ys, xs = np.nonzero(masks[j] & (image.depth > 0))
+    z = image.depth[ys, xs]
+    assert abs(pose.translation[2] - z.mean()) < 0.5
+
+
+def test_checkpoint_of_another_config_is_a_clear_error(base):
+  workdir = train_worker.trained_workdir(base)
+  config = train_worker.tiny_config(train_worker.synthetic_root(base))
+  config.model.width = 16
+  with pytest.raises(ValueError, match=r"checkpoints/8 does not match this config's model"):
+    inference.Predictor.from_checkpoint(workdir, config=config)
+  with pytest.raises(FileNotFoundError, match="config.json"):
+    inference.Predictor.from_checkpoint(os.path.join(base, "no_such_workdir"))
+
+
+# Every permutation of (0.1, 0.2, 0.3) m: one box per class, all with the same diagonal.
+SIZES = np.array(list(itertools.permutations((0.1, 0.2, 0.3))), np.float32)
+OFFSET = np.array([0.01, -0.02, 0.03], np.float32)  # the fake t/s net's centre offset
+
+
+class _FakeRotationNet:
+  """Returns R0^T A (exact NOCS of rotation R0) if its points are (p - t_hat) / ||s_hat||."""
+
+  def __init__(self, anchors, rotation):
+    self.anchors = jnp.asarray(anchors, jnp.float32)
+    self.rotation = jnp.asarray(rotation, jnp.float32)
+
+  def __call__(self, points, rgb, pixel_index, image):
+    # t_hat = centroid + OFFSET, so the normalised points average to -OFFSET / ||s_hat||.
+    mean = jnp.mean(points, axis=1)
+    ok = jnp.all(jnp.abs(mean + OFFSET / np.linalg.norm(SIZES[0])) < 1e-5, axis=-1)
+    nocs = jnp.einsum("mi,ij->mj", self.anchors, self.rotation)  # rows R0^T a
+    return jnp.where(ok[:, None, None], nocs, self.anchors)
+
+
+class _FakeModel:
+  def __init__(self, anchors, rotation):
+    self.rotation = _FakeRotationNet(anchors, rotation)
+
+  def eval(self):
+    pass
+
+  def ts(self, points, rgb, category):
+    # Fed points centred at their centroid (else NaN); answers OFFSET and the class's size.
+    centred = jnp.all(jnp.abs(jnp.mean(points, axis=1)) < 1e-5, axis=-1)
+    t = jnp.where(centred[:, None], OFFSET, jnp.nan)
+    return t, jnp.asarray(SIZES)[category]
+
+
+def test_predict_plumbing_recovers_an_exact_pose(base, monkeypatch):
+  config = train_worker.tiny_config(train_worker.synthetic_root(base))
+  config.eval.batch_size = 2  # 3 instances: two batches, the second padded
+  q, r = np.linalg.qr(np.random.default_rng(1).normal(size=(3, 3)))
+  r0 = q * np.sign(np.diag(r)) * np.sign(np.linalg.det(q * np.sign(np.diag(r))))  # in SO(3)
+  anchors = model_grid(config.model).anchors
+  monkeypatch.setattr(inference.state_lib, "merge_model", lambda *args: _FakeModel(anchors, r0))
+  predictor = inference.Predictor(config, None, {}, {}, {})
+
+  h, w = 120, 160
+  intrinsics = (150.0, 160.0, 80.0, 60.0)
+  depth = np.zeros((h, w), np.float32)
+  masks = np.zeros((4, h, w), bool)
+  boxes = ((10, 10, 40, 50), (50, 60, 100, 120), (0, 0, 3, 5), (70, 5, 110, 45))
+  depths = (0.6, 0.9, 0.5, 1.2)
+  for mask, (y1, x1, y2, x2), z in zip(masks, boxes, depths):
+    mask[y1:y2, x1:x2] = True
+    depth[y1:y2, x1:x2] = z
+  class_ids = np.array([1, 4, 0, 5])
+  rgb = np.random.default_rng(0).integers(0, 255, (h, w, 3), dtype=np.uint8)
+  poses = predictor.predict(rgb, depth, intrinsics, masks, class_ids)
+
+  assert poses[2] is None  # 15 pixels
+  fx, fy, cx, cy = intrinsics
+  for j in (0, 1, 3):
+    pose, (y1, x1, y2, x2), z = poses[j], boxes[j], depths[j]
+    np.testing.assert_allclose(pose.rotation, r0, atol=1e-4, err_msg=f"mask {j}")
+    assert pose.inlier_ratio == 1.0
+    np.testing.assert_array_equal(pose.size, SIZES[class_ids[j]])
+    # The points' centroid lies on the mask's plane z and inside its back-projected box.
+    centroid = pose.translation - OFFSET
+    np.testing.assert_allclose(centroid[2], z, rtol=1e-6)
+    assert (x1 - cx) * z / fx <= centroid[0] <= (x2 - 1 - cx) * z / fx
+    assert (y1 - cy) * z / fy <= centroid[1] <= (y2 - 1 - cy) * z / fy
+
+  # The result-pickle encoding: 3x3 = R ||s||, translation in the last column, scales s / ||s||.
+  rts, scales = inference.pose_matrices(
+    inference.PosePrediction(*(np.stack([f, f]) for f in poses[0]))
+  )
+  norm = np.linalg.norm(SIZES[1])
+  np.testing.assert_allclose(rts[0, :3, :3], poses[0].rotation * norm, rtol=1e-6)
+  np.testing.assert_allclose(rts[0, :3, 3], poses[0].translation)
+  np.testing.assert_array_equal(rts[0, 3], [0, 0, 0, 1])
+  np.testing.assert_allclose(scales[0], SIZES[1] / norm, rtol=1e-6)
+
+
+def test_predict_rejects_bad_images(base, monkeypatch):
+  config = train_worker.tiny_config(train_worker.synthetic_root(base))
+  predictor = inference.Predictor(config, None, {}, {}, {})
+  depth, masks = np.ones((8, 8), np.float32), np.ones((1, 8, 8), bool)
+  with pytest.raises(ValueError, match="rgb must be"):
+    predictor.predict(np.zeros((8, 8, 3), np.float32), depth, (1, 1, 4, 4), masks, [0])
+  with pytest.raises(ValueError, match="must match the image"):
+    predictor.predict(np.zeros((8, 9, 3), np.uint8), depth, (1, 1, 4, 4), masks, [0])
