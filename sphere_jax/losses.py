@@ -76,7 +76,7 @@ def _l1_norm(d: jax.Array) -> jax.Array:
 def _l2_norm(d: jax.Array) -> jax.Array:
   """Row-wise |d|_2: (M, D) -> (M,), with gradient 0 instead of NaN at d = 0 (double where)."""
   sq = jnp.sum(d * d, axis=-1)
-  ok = sq > 0
+  ok = sq != 0  # not `> 0`: a NaN must propagate, or the non-finite guard never sees it
   return jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
 
 
@@ -88,7 +88,7 @@ def arcosh1p(x: jax.Array) -> jax.Array:
   the double where returns value 0 and gradient 0 at exactly x = 0, and the true (large, finite)
   derivative for any x > 0.
   """
-  ok = x > 0
+  ok = x != 0  # not `> 0`: a NaN must propagate, or the non-finite guard never sees it
   xs = jnp.where(ok, x, 1.0)
   return jnp.where(ok, jnp.log1p(xs + jnp.sqrt(xs * (xs + 2.0))), 0.0)
 

@@ -71,10 +71,11 @@ def test_forward_contract_and_batch_independence():
   assert nocs.shape == (8, 768, 3) and t.shape == (8, 3) and s.shape == (8, 3)
   np.testing.assert_allclose(np.linalg.norm(nocs, axis=-1), 1.0, atol=1e-5)
   assert np.all(np.isfinite(t)) and np.all(np.isfinite(s))
-  # Inference-mode BatchNorm: instance 3 alone gives what it gives inside the batch.
-  alone = forward(state, *(a[3:4] for a in args))
-  for full, single in zip((nocs, t, s), alone):
-    np.testing.assert_allclose(np.asarray(full)[3:4], np.asarray(single), atol=2e-5)
+  # Inference-mode BatchNorm: instance 3 gives the same result whatever shares its batch. The
+  # batch of eight copies of it keeps the shape, so nothing compiles twice.
+  copies = forward(state, *(np.repeat(a[3:4], 8, axis=0) for a in args))
+  for full, single in zip((nocs, t, s), copies):
+    np.testing.assert_allclose(np.repeat(np.asarray(full)[3:4], 8, 0), single, atol=2e-5)
 
 
 def _asymmetric_shape(rng, n):

@@ -64,8 +64,9 @@ def test_mesh_and_batch_size_checks():
   batch = {"x": np.arange(8 * 3, dtype=np.float32).reshape(8, 3)}
   sharded = parallel.shard_batch(batch, mesh)["x"]
   assert sharded.shape == (8, 3)
-  # Device i holds rows 2i, 2i + 1: the batch is split along its leading axis.
+  # Each device holds 2 consecutive rows: the batch is split along its leading axis.
   for shard in sharded.addressable_shards:
+    assert shard.data.shape == (2, 3)
     np.testing.assert_array_equal(np.asarray(shard.data), batch["x"][shard.index])
 
 
