@@ -1,0 +1,71 @@
+"""Parameter table of a config's model, per component, against the paper's Table fps.
+
+  python -m sphere_jax.models.summary                       # the paper config, L = 2, 4, 6, 8
+  python -m sphere_jax.models.summary --config configs/synthetic.py --layers 2
+
+Models are built abstractly (`nnx.eval_shape`), so this allocates and initialises nothing.
+"""
+
+import argparse
+import importlib.util
+
+from flax import nnx
+
+from sphere_jax.config import default_config
+from sphere_jax.models.spherepose import FROZEN, PoseModel, count_params
+
+# The paper's Table fps: total parameters (M) by encoder depth.
+PAPER_TOTAL_M = {2: 25.7, 4: 26.1, 6: 26.5, 8: 26.9}
+
+
+def component_counts(model: PoseModel) -> dict[str, int]:
+  rot = model.rotation
+  parts = {
+    "image backbone": rot.image_backbone,
+    "point backbone": rot.point_backbone,
+    "fusion": rot.fuse,
+    "encoder": rot.encoder,
+    "NOCS head": (rot.head_hidden, rot.head_out),
+    "t/s net": model.ts,
+  }
+  counts = {}
+  for name, part in parts.items():
+    members = part if isinstance(part, tuple) else (part,)
+    counts[name] = sum(count_params(p) for p in members if p is not None)
+  counts["total"] = count_params(model)
+  counts["frozen"] = count_params(model, FROZEN)
+  return counts
+
+
+def _load_config(path: str | None):
+  if path is None:
+    return default_config()
+  spec = importlib.util.spec_from_file_location("config_module", path)
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  return module.get_config()
+
+
+def main(argv=None) -> None:
+  parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  parser.add_argument("--config", default=None, help="config file (default: the paper's)")
+  parser.add_argument("--layers", default="2,4,6,8", help="encoder depths L to tabulate")
+  args = parser.parse_args(argv)
+  config = _load_config(args.config)
+  rows = []
+  for layers in (int(x) for x in args.layers.split(",")):
+    cfg = config.model.copy_and_resolve_references()
+    cfg.num_layers = layers
+    model = nnx.eval_shape(lambda cfg=cfg: PoseModel(cfg, rngs=nnx.Rngs(params=0, dropout=1)))
+    rows.append((layers, component_counts(model)))
+  names = list(rows[0][1])
+  print("| L | " + " | ".join(names) + " | paper total |")
+  print("|" + "---|" * (len(names) + 2))
+  for layers, counts in rows:
+    paper = PAPER_TOTAL_M.get(layers)
+    paper_text = f"{paper} M" if paper is not None and args.config is None else "-"
+    print(f"| {layers} | " + " | ".join(f"{counts[n]:,}" for n in names) + f" | {paper_text} |")
+
+
+if __name__ == "__main__":
+  main()
