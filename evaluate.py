@@ -31,9 +31,9 @@ _OVERLAYS = flags.DEFINE_integer("overlays", 4, "Pose overlay images to draw.")
 
 
 def score_results(results_dir: str, dataset: str, out_dir: str, name: str = "ours"):
-  from sphere_jax.eval import nocs_metrics, report
+  from sphere_jax.eval import report, results_io
 
-  metrics = nocs_metrics.evaluate_folder(results_dir, dataset=dataset)
+  metrics = results_io.evaluate_folder(results_dir, dataset=dataset)
   # NOCS-protocol folders may be CAMERA25 or REAL275: only HouseCat6D's baseline is certain.
   baselines = report.PUBLISHED.get("housecat6d") if dataset == "housecat6d" else None
   return metrics, report.write_report(metrics, out_dir, name=name, baselines=baselines)
@@ -41,7 +41,7 @@ def score_results(results_dir: str, dataset: str, out_dir: str, name: str = "our
 
 def evaluate_workdir(workdir: str, config, out_dir: str, step, max_images, overlays):
   from sphere_jax.data import datasets
-  from sphere_jax.eval import nocs_metrics, report, runner, visualize
+  from sphere_jax.eval import report, results_io, runner, visualize
   from sphere_jax.inference import Predictor
 
   predictor = Predictor.from_checkpoint(workdir, step=step, config=config)
@@ -63,7 +63,7 @@ def evaluate_workdir(workdir: str, config, out_dir: str, step, max_images, overl
     f"({stats.instances / max(seconds, 1e-9):.1f} instances/s incl. data loading)"
   )
   protocol = "housecat6d" if config.data.name == "housecat6d" else "nocs"
-  metrics = nocs_metrics.evaluate_folder(results_dir, dataset=protocol)
+  metrics = results_io.evaluate_folder(results_dir, dataset=protocol)
   errors = None
   if stats.pred_nocs is not None:
     errors = report.nocs_errors(stats.pred_nocs, stats.gt_nocs)

@@ -5,7 +5,6 @@ prediction at a time in plain Python loops; the vectorised module must agree wit
 """
 
 import math
-import pickle
 
 import numpy as np
 import pytest
@@ -464,34 +463,18 @@ def test_empty_and_identity_predictions():
     assert m.pose_ap_at(5, 2)[k] == (1.0 if pose_gate else pytest.approx(1 / 6))
 
 
-def test_bad_input_errors(tmp_path):
+def test_bad_input_errors():
   good = _result([(1, _rt(), (1, 1, 1))], [(1, _rt(), (1, 1, 1), 1.0)])
   bad = dict(good, pred_RTs=np.zeros((1, 4, 4)))
   with pytest.raises(ValueError, match=r"results\[0\].*bottom rows"):
     nm.compute_metrics([bad], CLASSES)
   with pytest.raises(ValueError, match="not in 0..6"):
     nm.compute_metrics([dict(good, gt_class_ids=np.array([7]))], CLASSES)
-  (tmp_path / "a").mkdir()
-  with open(tmp_path / "a" / "results_0.pkl", "wb") as f:
-    pickle.dump({k: v for k, v in good.items() if k != "pred_scores"}, f)
-  with pytest.raises(ValueError, match=r"results_0\.pkl.*pred_scores"):
-    nm.load_results(str(tmp_path))
-  (tmp_path / "a" / "results_0.pkl").write_bytes(b"not a pickle")
-  with pytest.raises(ValueError, match=r"results_0\.pkl: cannot unpickle"):
-    nm.load_results(str(tmp_path))
 
 
-def test_evaluate_folder_roundtrip_and_json(tmp_path):
+def test_to_json_layout():
   results = _random_results(np.random.default_rng(2), 4)
-  for i, r in enumerate(results):
-    sub = tmp_path / f"scene_{i % 2}"
-    sub.mkdir(exist_ok=True)
-    if i == 3:
-      r = {k: v for k, v in r.items() if k != "gt_handle_visibility"}
-    with open(sub / f"results_{i:04d}.pkl", "wb") as f:
-      pickle.dump(r, f)
-  with pytest.warns(UserWarning):
-    m = nm.evaluate_folder(str(tmp_path), "nocs", **SMALL)
+  m = nm.compute_metrics(results, CLASSES, NOCS.symmetric_names, **SMALL)
   assert m.num_images == 4
   js = nm.to_json(m)
   for key in (

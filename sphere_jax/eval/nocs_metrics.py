@@ -36,10 +36,7 @@ without a valid instance) gets IoU 0 and never matches, which is what its w = 0 
 in the reference.
 """
 
-import glob
 import math
-import os
-import pickle
 import warnings
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any, NamedTuple
@@ -576,57 +573,3 @@ def to_json(metrics: NocsMetrics) -> dict[str, Any]:
     },
     "protocol": {"class_names": list(m.class_names), **m.settings},
   }
-
-
-def load_results(folder: str) -> list[dict[str, Any]]:
-  """Reads every *.pkl under `folder` (recursively, sorted by path) as result dicts.
-
-  A pickle may hold one dict or a list of dicts. Each dict gets "result_path" (for messages);
-  a missing gt_handle_visibility is filled with ones, as VI-Net's `evaluate` does.
-  """
-  paths = sorted(glob.glob(os.path.join(folder, "**", "*.pkl"), recursive=True))
-  if not paths:
-    raise FileNotFoundError(f"no *.pkl result files under {folder!r}")
-  results, filled = [], 0
-  for path in paths:
-    try:
-      with open(path, "rb") as f:
-        try:
-          loaded = pickle.load(f)
-        except UnicodeDecodeError:  # Python 2 pickles of NumPy arrays
-          f.seek(0)
-          loaded = pickle.load(f, encoding="latin1")
-    except Exception as e:
-      raise ValueError(f"{path}: cannot unpickle ({type(e).__name__}: {e})") from e
-    items = loaded if isinstance(loaded, list) else [loaded]
-    for i, item in enumerate(items):
-      source = path if isinstance(loaded, dict) else f"{path}[{i}]"
-      if not isinstance(item, dict):
-        raise ValueError(f"{source}: holds {type(item).__name__}, want a result dict")
-      missing = [k for k in REQUIRED_KEYS if k not in item]
-      if missing:
-        raise ValueError(f"{source}: result lacks keys {missing}")
-      if "gt_handle_visibility" not in item:
-        item["gt_handle_visibility"] = np.ones(len(item["gt_class_ids"]), dtype=np.int64)
-        filled += 1
-      item.setdefault("result_path", source)
-      results.append(item)
-  if filled:
-    warnings.warn(
-      f"{filled} results under {folder} lack gt_handle_visibility; assumed 1", stacklevel=2
-    )
-  return results
-
-
-def evaluate_folder(folder: str, dataset: str = "nocs", **kwargs: Any) -> NocsMetrics:
-  """load_results + compute_metrics with the class list and symmetry rules of `dataset`.
-
-  dataset: "nocs" (CAMERA25 / REAL275) or "housecat6d"; kwargs go to compute_metrics.
-  """
-  if dataset not in PROTOCOLS:
-    raise ValueError(f"dataset {dataset!r} not in {sorted(PROTOCOLS)}")
-  protocol = PROTOCOLS[dataset]
-  kwargs.setdefault("handle_mug", protocol.handle_mug)
-  return compute_metrics(
-    load_results(folder), protocol.class_names, protocol.symmetric_names, **kwargs
-  )

@@ -1,0 +1,72 @@
+"""Folders of standard NOCS result pickles: reading them and scoring them with a benchmark's rules.
+
+The files are the per-image pickles NOCS, VI-Net and AG-Pose write (and `runner.write_results`
+writes): a dict with `nocs_metrics.REQUIRED_KEYS`, or a list of such dicts. The checks of each
+dict's contents stay with `nocs_metrics.compute_metrics`, which scores in-memory results too;
+this module only adds what comes from files: unpickling, the path for messages, and VI-Net's
+default handle visibility.
+"""
+
+import glob
+import os
+import pickle
+import warnings
+from typing import Any
+
+import numpy as np
+
+from sphere_jax.eval import nocs_metrics
+
+
+def load_results(folder: str) -> list[dict[str, Any]]:
+  """Reads every *.pkl under `folder` (recursively, sorted by path) as result dicts.
+
+  A pickle may hold one dict or a list of dicts. Each dict gets "result_path" (for messages);
+  a missing gt_handle_visibility is filled with ones, as VI-Net's `evaluate` does.
+  """
+  paths = sorted(glob.glob(os.path.join(folder, "**", "*.pkl"), recursive=True))
+  if not paths:
+    raise FileNotFoundError(f"no *.pkl result files under {folder!r}")
+  results, filled = [], 0
+  for path in paths:
+    try:
+      with open(path, "rb") as f:
+        try:
+          loaded = pickle.load(f)
+        except UnicodeDecodeError:  # Python 2 pickles of NumPy arrays
+          f.seek(0)
+          loaded = pickle.load(f, encoding="latin1")
+    except Exception as e:
+      raise ValueError(f"{path}: cannot unpickle ({type(e).__name__}: {e})") from e
+    items = loaded if isinstance(loaded, list) else [loaded]
+    for i, item in enumerate(items):
+      source = path if isinstance(loaded, dict) else f"{path}[{i}]"
+      if not isinstance(item, dict):
+        raise ValueError(f"{source}: holds {type(item).__name__}, want a result dict")
+      missing = [k for k in nocs_metrics.REQUIRED_KEYS if k not in item]
+      if missing:
+        raise ValueError(f"{source}: result lacks keys {missing}")
+      if "gt_handle_visibility" not in item:
+        item["gt_handle_visibility"] = np.ones(len(item["gt_class_ids"]), dtype=np.int64)
+        filled += 1
+      item.setdefault("result_path", source)
+      results.append(item)
+  if filled:
+    warnings.warn(
+      f"{filled} results under {folder} lack gt_handle_visibility; assumed 1", stacklevel=2
+    )
+  return results
+
+
+def evaluate_folder(folder: str, dataset: str = "nocs", **kwargs: Any) -> nocs_metrics.NocsMetrics:
+  """load_results + compute_metrics with the class list and symmetry rules of `dataset`.
+
+  dataset: "nocs" (CAMERA25 / REAL275) or "housecat6d"; kwargs go to compute_metrics.
+  """
+  if dataset not in nocs_metrics.PROTOCOLS:
+    raise ValueError(f"dataset {dataset!r} not in {sorted(nocs_metrics.PROTOCOLS)}")
+  protocol = nocs_metrics.PROTOCOLS[dataset]
+  kwargs.setdefault("handle_mug", protocol.handle_mug)
+  return nocs_metrics.compute_metrics(
+    load_results(folder), protocol.class_names, protocol.symmetric_names, **kwargs
+  )
