@@ -146,3 +146,27 @@ def test_predict_rejects_bad_images(base, monkeypatch):
     predictor.predict(np.zeros((8, 8, 3), np.float32), depth, (1, 1, 4, 4), masks, [0])
   with pytest.raises(ValueError, match="must match the image"):
     predictor.predict(np.zeros((8, 9, 3), np.uint8), depth, (1, 1, 4, 4), masks, [0])
+
+
+def test_evaluate_workdir_writes_results_report_and_overlays(base, tmp_path):
+  """`evaluate.py --workdir`: one result pickle per test image, scored, reported, drawn."""
+  import pickle
+  import sys
+
+  sys.path.insert(0, train_worker.REPO_ROOT)
+  import evaluate
+
+  workdir = train_worker.trained_workdir(base)
+  out = str(tmp_path / "eval")
+  files = evaluate.evaluate_workdir(workdir, None, out, None, None, 2)
+  source = datasets.test_source(inference.Predictor.from_checkpoint(workdir).config)
+  names = sorted(os.listdir(os.path.join(out, "results")))
+  assert names == sorted(source[i].name for i in range(len(source)))
+  with open(os.path.join(out, "results", names[0]), "rb") as f:
+    result = pickle.load(f)
+  image = source[[source[i].name for i in range(len(source))].index(names[0])]
+  np.testing.assert_array_equal(result["gt_RTs"], image.gt_RTs)  # ground truth copied through
+  assert result["pred_RTs"].shape == (int(image.valid.sum()), 4, 4)
+  for path in (files.metrics_json, files.table, files.curves, files.nocs_errors):
+    assert os.path.getsize(path) > 0
+  assert sorted(os.listdir(os.path.join(out, "overlays"))) == ["pose_0000.png", "pose_0001.png"]
