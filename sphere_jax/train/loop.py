@@ -15,7 +15,6 @@ import os
 import time
 
 import jax
-import jax.numpy as jnp
 import ml_collections
 import numpy as np
 from tqdm import tqdm
@@ -142,13 +141,3 @@ def _check_finite(state: state_lib.TrainState, checkpointer: ckpt_lib.Checkpoint
       bad_step, step_lib.bad_terms_names(int(state.bad_terms)), checkpointer.latest_step()
     )
 
-
-def params_fingerprint(state: state_lib.TrainState) -> float:
-  """A scalar summary of the parameters (multi-process and resume checks)."""
-  leaves = jax.tree.leaves(state.params)
-  return float(
-    sum(
-      jnp.sum(jnp.abs(x.astype(jnp.float64 if x.dtype == jnp.float64 else jnp.float32)))
-      for x in leaves
-    )
-  )
