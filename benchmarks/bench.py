@@ -20,7 +20,6 @@ a 2-core CPU; its figures are for smoke testing, not for the README.
 
 import argparse
 import contextlib
-import importlib.util
 import json
 import os
 import resource
@@ -34,6 +33,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from benchmarks import parts  # noqa: E402  (per-component, scaling and pipeline parts)
 from sphere_jax import config as config_lib  # noqa: E402
 from sphere_jax.data.types import Batch  # noqa: E402
 from sphere_jax.models.spherepose import count_params  # noqa: E402
@@ -45,14 +45,7 @@ PARTS = ("matmul", "train", "infer", "components", "scaling", "attention", "pipe
 
 def load_config(name: str):
   """'paper' (sphere_jax.config.default_config) or a config file with get_config()."""
-  if name == "paper":
-    return config_lib.default_config()
-  spec = importlib.util.spec_from_file_location("_bench_config", name)
-  if spec is None or spec.loader is None:
-    raise FileNotFoundError(f"--config {name!r}: neither 'paper' nor a Python config file")
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  return module.get_config()
+  return config_lib.default_config() if name == "paper" else config_lib.load_config_file(name)
 
 
 def fake_batch(config, batch: int, seed: int = 0) -> Batch:
@@ -119,23 +112,11 @@ def compiled_figures(compiled) -> dict:
   return out
 
 
-def timed(fn, steps: int, warmup: int = 1) -> float:
-  """Median seconds of fn() (which must block) over `steps` calls after `warmup`."""
-  for _ in range(warmup):
-    fn()
-  times = []
-  for _ in range(steps):
-    start = time.perf_counter()
-    fn()
-    times.append(time.perf_counter() - start)
-  return float(np.median(times))
-
-
 def bench_matmul(quick: bool) -> dict:
   n = 1024 if quick else (8192 if jax.default_backend() == "gpu" else 2048)
   a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32)
   dot = jax.jit(jnp.dot)
-  sec = timed(lambda: dot(a, a).block_until_ready(), 3 if quick else 10, warmup=2)
+  sec = parts.timed(lambda: dot(a, a).block_until_ready(), 3 if quick else 10, warmup=2)
   return {"n": n, "seconds": sec, "flops_per_s": 2 * n**3 / sec}
 
 
@@ -158,7 +139,7 @@ def bench_train(config, batch: int, steps: int, peak: float | None) -> dict:
     holder[0], metrics = compiled(holder[0], data)
     jax.block_until_ready(metrics)
 
-  sec = timed(one, steps)
+  sec = parts.timed(one, steps)
   out |= {
     "batch": batch,
     "step_s": sec,
@@ -186,7 +167,7 @@ def bench_infer(config, batch: int, steps: int) -> dict:
   compiled = predictor._infer.lower(*predictor._weights, data, key).compile()
   out = {"compile_s": time.perf_counter() - start, **compiled_figures(compiled)}
   predictor._infer = compiled  # the same jitted path, without re-tracing
-  sec = timed(lambda: predictor.predict_batch(data, key), steps)  # includes device_get
+  sec = parts.timed(lambda: predictor.predict_batch(data, key), steps)  # includes device_get
   return out | {"batch": batch, "batch_s": sec, "instances_per_s": batch / sec}
 
 
@@ -208,7 +189,6 @@ def main(argv=None):
   parser.add_argument("--attention-nsides", default="8,16,32", help="attention part: nside values")
   parser.add_argument("--data", default=None, help="pipeline: dataset root (CAMERA layout)")
   args = parser.parse_args(argv)
-  from benchmarks import parts  # the per-component and scaling measurements
 
   config = load_config(args.config)
   if args.dtype:

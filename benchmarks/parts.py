@@ -31,8 +31,10 @@ def quick_config(config):
   return c
 
 
-def _timed(fn, steps):
-  fn()
+def timed(fn, steps: int, warmup: int = 1) -> float:
+  """Median seconds of fn() (which must block) over `steps` calls after `warmup`."""
+  for _ in range(warmup):
+    fn()
   times = []
   for _ in range(steps):
     start = time.perf_counter()
@@ -46,7 +48,7 @@ def _measure(fn, args, steps) -> dict:
   start = time.perf_counter()
   compiled = jax.jit(fn).lower(*args).compile()
   compile_s = time.perf_counter() - start
-  sec = _timed(lambda: jax.block_until_ready(compiled(*args)), steps)
+  sec = timed(lambda: jax.block_until_ready(compiled(*args)), steps)
   cost = compiled.cost_analysis()
   cost = cost[0] if isinstance(cost, list | tuple) else cost or {}
   mem = compiled.memory_analysis()
@@ -161,7 +163,7 @@ def train_step_figures(config, batch_size: int, steps: int, fake_batch) -> dict:
     holder[0], metrics = compiled(holder[0], data)
     jax.block_until_ready(metrics)
 
-  sec = _timed(one, steps)
+  sec = timed(one, steps)
   mem = compiled.memory_analysis()
   loss = float(compiled(holder[0], data)[1]["loss"])
   return {
@@ -212,7 +214,7 @@ def attention_memory(config, batch_size, nsides, quick, fake_batch) -> dict:
       out["encoder_temp_mb"][name][nside] = mem.temp_size_in_bytes / 2**20
       big = name == "softmax" and m > 4000  # 12,288^2 logits: compiled for memory, not run
       if not big:
-        out["encoder_step_s"][name][nside] = _timed(
+        out["encoder_step_s"][name][nside] = timed(
           lambda c=compiled, s=state, x=x: jax.block_until_ready(c(*s, x)), 1
         )
   for nside in [] if quick else nsides[-2:]:

@@ -4,6 +4,8 @@
 place documents every switch (DESIGN.md §2). Each ablation of the paper is one field here.
 """
 
+import importlib.util
+
 import ml_collections
 
 # NOCS categories, 1-based class ids in the official files; models use 0-based ids.
@@ -134,3 +136,13 @@ def default_config() -> ml_collections.ConfigDict:
   c.eval.batch_size = 32
   c.eval.split = "test"
   return c
+
+
+def load_config_file(path: str) -> ml_collections.ConfigDict:
+  """`get_config()` of a config file (as `--config` takes), for tools outside absl flags."""
+  spec = importlib.util.spec_from_file_location("_sphere_jax_config_file", path)
+  if spec is None or spec.loader is None:
+    raise FileNotFoundError(f"config file {path!r}: not a Python file")
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  return module.get_config()

@@ -189,15 +189,6 @@ def trained_workdir(base: str) -> str:
   return workdir
 
 
-def _load_config(path: str):
-  import importlib.util
-
-  spec = importlib.util.spec_from_file_location("tiny_config_file", path)
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  return module.get_config()
-
-
 def _run_train(argv: list[str]) -> None:
   from absl import app, flags
 
@@ -237,9 +228,10 @@ def _run_distributed(
   )
   import numpy as np
 
+  from sphere_jax.config import load_config_file
   from sphere_jax.train import loop
 
-  state = loop.train(_load_config(config_file), workdir, stop_after=int(steps), progress=False)
+  state = loop.train(load_config_file(config_file), workdir, stop_after=int(steps), progress=False)
   leaves = jax.tree_util.tree_leaves_with_path(state.params)
   np.savez(
     out,

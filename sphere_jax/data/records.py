@@ -28,7 +28,6 @@ no other change. Instances the reader returns as None are not written.
 """
 
 import argparse
-import importlib.util
 import io
 import json
 import os
@@ -39,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from sphere_jax.config import load_config_file
 from sphere_jax.data import sample as sample_lib
 from sphere_jax.data.types import InstanceRecord
 
@@ -215,15 +215,6 @@ def record_sources(roots: Sequence[str]) -> list[RecordSource]:
   return [RecordSource(r) for r in roots]
 
 
-def _load_config(path: str):
-  spec = importlib.util.spec_from_file_location("_records_config", path)
-  if spec is None or spec.loader is None:
-    raise FileNotFoundError(f"--config {path}: not a Python file")
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  return module.get_config()
-
-
 def main(argv: list[str] | None = None) -> None:
   parser = argparse.ArgumentParser(prog="python -m sphere_jax.data.records", description=__doc__)
   group = parser.add_mutually_exclusive_group(required=True)
@@ -238,7 +229,7 @@ def main(argv: list[str] | None = None) -> None:
   from sphere_jax.data.formats import nocs
 
   if args.config:
-    config = _load_config(args.config)
+    config = load_config_file(args.config)
     datasets.prepare(config)
     sources, _ = datasets.train_sources(config)
   else:

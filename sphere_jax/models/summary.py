@@ -7,11 +7,10 @@ Models are built abstractly (`nnx.eval_shape`), so this allocates and initialise
 """
 
 import argparse
-import importlib.util
 
 from flax import nnx
 
-from sphere_jax.config import default_config
+from sphere_jax.config import default_config, load_config_file
 from sphere_jax.models.spherepose import FROZEN, PoseModel, count_params
 
 # The paper's Table fps: total parameters (M) by encoder depth.
@@ -37,21 +36,12 @@ def component_counts(model: PoseModel) -> dict[str, int]:
   return counts
 
 
-def _load_config(path: str | None):
-  if path is None:
-    return default_config()
-  spec = importlib.util.spec_from_file_location("config_module", path)
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  return module.get_config()
-
-
 def main(argv=None) -> None:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("--config", default=None, help="config file (default: the paper's)")
   parser.add_argument("--layers", default="2,4,6,8", help="encoder depths L to tabulate")
   args = parser.parse_args(argv)
-  config = _load_config(args.config)
+  config = default_config() if args.config is None else load_config_file(args.config)
   rows = []
   for layers in (int(x) for x in args.layers.split(",")):
     cfg = config.model.copy_and_resolve_references()

@@ -140,4 +140,3 @@ def _check_finite(state: state_lib.TrainState, checkpointer: ckpt_lib.Checkpoint
     raise NonFiniteLossError(
       bad_step, step_lib.bad_terms_names(int(state.bad_terms)), checkpointer.latest_step()
     )
-
