@@ -116,7 +116,8 @@ def _gt_nocs(predictor: Predictor, rotations: np.ndarray, symmetric: np.ndarray)
   """O_gt = R^T A per instance, symmetric rotations canonicalised as in training."""
   from sphere_jax.data.augment import canonical_symmetric_rotation
   from sphere_jax.models.spherepose import model_grid
+  from sphere_jax.train.step import nocs_targets
 
   anchors = model_grid(predictor.config.model).anchors
   rots = [canonical_symmetric_rotation(r) if sym else r for r, sym in zip(rotations, symmetric)]
-  return np.einsum("mi,kij->kmj", anchors, np.stack(rots))
+  return np.asarray(nocs_targets(anchors, np.stack(rots)))

@@ -44,8 +44,13 @@ def grid_for(name: str, nside: int, nest: bool, equirect_shape: tuple, fibonacci
   )
 
 
+def grid_key(cfg: ml_collections.ConfigDict) -> tuple:
+  """The hashable grid fields of a model config (`grid_for`'s arguments)."""
+  return (cfg.grid, cfg.nside, cfg.nest, tuple(cfg.equirect_shape), cfg.fibonacci_cells)
+
+
 def model_grid(cfg: ml_collections.ConfigDict) -> grids.SphericalGrid:
-  return grid_for(cfg.grid, cfg.nside, cfg.nest, tuple(cfg.equirect_shape), cfg.fibonacci_cells)
+  return grid_for(*grid_key(cfg))
 
 
 def _safe_normalize(x: jax.Array, eps: float = 1e-12) -> jax.Array:
@@ -60,7 +65,7 @@ class SpherePose(nnx.Module):
   """The rotation network: normalised points -> per-anchor unit NOCS vectors."""
 
   def __init__(self, cfg: ml_collections.ConfigDict, *, rngs: nnx.Rngs):
-    self.grid_key = (cfg.grid, cfg.nside, cfg.nest, tuple(cfg.equirect_shape), cfg.fibonacci_cells)
+    self.grid_key = grid_key(cfg)
     self.num_cells = grid_for(*self.grid_key).num_cells
     self.max_radius = float(cfg.max_radius)
     self.use_rgb = bool(cfg.use_rgb)

@@ -119,13 +119,13 @@ def train(
         )
         window, window_start, t0 = [], done, time.perf_counter()
         if done % tc.checkpoint_every == 0 or done == end:
-          checkpointer.save(done, state, data_iter, metrics={"loss": means["loss"]})
+          # The final step is saved even off the save interval (orbax would skip it).
+          final = done == tc.num_steps
+          checkpointer.save(done, state, data_iter, metrics={"loss": means["loss"]}, force=final)
       elif done % tc.checkpoint_every == 0:
         _check_finite(state, checkpointer)
         checkpointer.save(done, state, data_iter)
       bar.update(1)
-    if end == tc.num_steps and checkpointer.latest_step() != end:
-      checkpointer.save(end, state, data_iter, force=True)
   finally:
     bar.close()
     checkpointer.close()
