@@ -42,6 +42,7 @@ def get_config():
     net.nsamples = (8, 16)
     net.sa_mlps = SMALL_SA
     net.fp_mlps = SMALL_FP
+  m.tsnet.head_mlp = (64, 32)
 
   # Without image features the crop only feeds nothing but the pixel remap: keep it tiny, and
   # skip colour jitter (half the CPU cost of a training sample).

@@ -70,6 +70,12 @@ def model_config() -> ml_collections.ConfigDict:
   m.attention = "softmax"  # softmax | chunked | linear
   m.attention_chunk = 512  # query chunk for the memory-efficient path
   m.attention_implementation = ""  # '' (XLA) | cudnn, passed to jax.nn.dot_product_attention
+  # Initial value of the learnable (M, C) position embedding: trunc_normal (ViT-style, std
+  # 0.02) | anchor_fourier (random Fourier features of the anchor directions).
+  m.pos_embed_init = "trunc_normal"
+  # NOCS head: shared (category-agnostic, the paper) | per_class (3 outputs per category).
+  m.nocs_head = "shared"
+  m.class_embedding = False  # add a learned class embedding to every cell token
 
   # Translation/size network (VI-Net's PointNet++ in metres, features [xyz, rgb]).
   m.tsnet = ml_collections.ConfigDict()
@@ -78,6 +84,7 @@ def model_config() -> ml_collections.ConfigDict:
   m.tsnet.nsamples = (16, 32)
   m.tsnet.sa_mlps = ((16, 16, 32), (32, 32, 64), (64, 64, 128), (128, 128, 256))
   m.tsnet.fp_mlps = ((256, 256), (256, 256), (256, 256), (512, 512))
+  m.tsnet.head_mlp = (256, 128)  # per-point translation / size heads' hidden widths
   m.tsnet.dropout = 0.2
   return m
 

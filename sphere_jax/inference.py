@@ -47,7 +47,7 @@ def _infer(
   # ||s_hat|| is clamped so a degenerate size prediction cannot blow the points up.
   safe_size = jnp.where(jnp.linalg.norm(size, axis=-1, keepdims=True) > 1e-3, size, 1e-3)
   points = normalize_for_rotation(batch.points, translation, safe_size)
-  nocs = model.rotation(points, batch.rgb, batch.pixel_index, batch.image)
+  nocs = model.rotation(points, batch.rgb, batch.pixel_index, batch.image, batch.category)
   anchors = jnp.broadcast_to(model.rotation.anchors, nocs.shape)
   solve = functools.partial(
     procrustes.ransac_umeyama, num_hypotheses=num_hypotheses, sample_size=sample_size

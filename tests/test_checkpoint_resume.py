@@ -166,3 +166,21 @@ def test_non_finite_loss_stops_the_run_and_keeps_the_last_good_checkpoint(
   assert not np.array_equal(
     jax.tree.leaves(state.params)[0], np.asarray(jax.tree.leaves(init.params)[0])
   )
+
+
+def test_config_of_an_older_workdir_gains_new_fields_with_their_defaults(tmp_path):
+  """A config.json written before a field existed still loads; saved values all win."""
+  from sphere_jax.config import default_config
+
+  saved = default_config().to_dict()
+  del saved["model"]["pos_embed_init"], saved["model"]["tsnet"]["head_mlp"]
+  saved["model"]["width"] = 48
+  saved["model"]["tsnet"]["npoints"] = [32, 16]
+  saved["extra"] = {"note": "from a fork"}
+  with open(tmp_path / "config.json", "w") as f:
+    json.dump(saved, f)
+  config = ckpt_lib.read_config(str(tmp_path))
+  assert config.model.pos_embed_init == "trunc_normal"  # what older code did
+  assert tuple(config.model.tsnet.head_mlp) == (256, 128)
+  assert config.model.width == 48 and list(config.model.tsnet.npoints) == [32, 16]
+  assert config.extra.note == "from a fork"

@@ -127,3 +127,38 @@ def test_linear_encoder_is_finite_and_differs_from_softmax():
   y_lin, y_soft = np.asarray(lin(x)), np.asarray(soft(x))
   assert y_lin.shape == (B, M, C) and np.all(np.isfinite(y_lin))
   assert np.abs(y_lin - y_soft).max() > 1e-3  # the switch really changes the kernel
+
+
+def test_anchor_fourier_embedding_is_a_smooth_function_of_the_anchors():
+  """The 'anchor_fourier' start: unit-variance channels, similarity falling with anchor angle."""
+  from sphere_jax.geometry import grids
+
+  anchors = grids.get("healpix", nside=4).anchors  # (192, 3)
+  key = jax.random.key(3)
+  emb = np.asarray(encoder_lib.anchor_fourier_embedding(key, anchors, 128), np.float64)
+  assert emb.shape == (192, 128) and np.all(np.isfinite(emb))
+  np.testing.assert_allclose(np.mean(emb**2), 1.0, atol=1e-5)  # sin^2 + cos^2 per pair
+  # Oracle: E_m . E_k / C = mean_j cos(w_j . (a_m - a_k)) (sin/cos pairs, phase cancels), a sum
+  # of kernels that starts at 1 and decays with the distance. Bin by angle between anchors.
+  sim = emb @ emb.T / 128
+  angle = np.degrees(np.arccos(np.clip(anchors @ anchors.T, -1, 1)))
+  np.testing.assert_allclose(np.diag(sim), 1.0, atol=1e-5)
+  near = sim[(angle > 1) & (angle < 20)].mean()
+  mid = sim[(angle > 40) & (angle < 60)].mean()
+  far = sim[angle > 90].mean()
+  assert near > 0.6 and near > mid + 0.2 and mid > far, (near, mid, far)
+  # The encoder takes it as the initial value of its (free) parameter.
+  enc = encoder_lib.SphericalEncoder(
+    192, 128, 1, 4, 4, pos_embed_init="anchor_fourier", anchors=anchors, rngs=nnx.Rngs(0)
+  )
+  assert isinstance(enc.pos_embed, nnx.Param)
+  np.testing.assert_allclose(np.mean(np.asarray(enc.pos_embed[...]) ** 2), 1.0, atol=0.1)
+
+
+def test_position_embedding_init_rejects_bad_arguments():
+  import pytest
+
+  with pytest.raises(ValueError, match="anchors of shape"):
+    encoder_lib.SphericalEncoder(48, 16, 1, 4, 4, pos_embed_init="anchor_fourier", rngs=nnx.Rngs(0))
+  with pytest.raises(ValueError, match="pos_embed_init='sinusoid'"):
+    encoder_lib.SphericalEncoder(48, 16, 1, 4, 4, pos_embed_init="sinusoid", rngs=nnx.Rngs(0))

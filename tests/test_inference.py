@@ -70,7 +70,7 @@ class _FakeRotationNet:
     self.anchors = jnp.asarray(anchors, jnp.float32)
     self.rotation = jnp.asarray(rotation, jnp.float32)
 
-  def __call__(self, points, rgb, pixel_index, image):
+  def __call__(self, points, rgb, pixel_index, image, category):
     # t_hat = centroid + OFFSET, so the normalised points average to -OFFSET / ||s_hat||.
     mean = jnp.mean(points, axis=1)
     ok = jnp.all(jnp.abs(mean + OFFSET / np.linalg.norm(SIZES[0])) < 1e-5, axis=-1)

@@ -78,25 +78,70 @@ def test_forward_contract_and_batch_independence():
     np.testing.assert_allclose(np.repeat(np.asarray(full)[3:4], 8, 0), single, atol=2e-5)
 
 
+def test_per_class_nocs_head_is_the_shared_head_of_each_class():
+  """The per_class head with class k's columns set to a shared head gives that head's output."""
+  cfg = default_config().model
+  cfg.update(nside=2, image_features="none", point_backbone="none", width=16, num_layers=1)
+  shared = SpherePose(cfg, rngs=nnx.Rngs(0))
+  cfg.nocs_head = "per_class"
+  per_class = SpherePose(cfg, rngs=nnx.Rngs(0))  # same draws up to the head's last layer
+  points, rgb, pixel, image, _ = _inputs(np.random.default_rng(1), 3, 64, cfg.crop_size)
+  category = np.array([4, 0, 9], np.int32)  # 9 is not a class
+  kernel = np.asarray(per_class.head_out.kernel[...]).copy()
+  bias = np.asarray(per_class.head_out.bias[...]).copy()
+  for k in (4, 0):
+    kernel[:, 3 * k : 3 * k + 3] = shared.head_out.kernel[...]
+    bias[3 * k : 3 * k + 3] = shared.head_out.bias[...]
+  per_class.head_out.kernel[...] = jnp.asarray(kernel)
+  per_class.head_out.bias[...] = jnp.asarray(bias)
+  want = np.asarray(shared(points, rgb, pixel, image))
+  got = np.asarray(per_class(points, rgb, pixel, image, jnp.asarray(category)))
+  np.testing.assert_allclose(got[:2], want[:2], atol=1e-6)
+  assert np.all(np.isnan(got[2]))
+  assert per_class.head_out.kernel.shape == (16, 18)
+  with pytest.raises(ValueError, match="need the instances' category ids"):
+    per_class(points, rgb, pixel, image)
+
+
+def test_class_embedding_conditions_every_cell_on_the_category():
+  cfg = default_config().model
+  cfg.update(nside=2, image_features="none", point_backbone="none", width=16, num_layers=1)
+  cfg.class_embedding = True
+  model = SpherePose(cfg, rngs=nnx.Rngs(0))
+  points, rgb, pixel, image, _ = _inputs(np.random.default_rng(2), 1, 64, cfg.crop_size)
+  run = lambda c: np.asarray(model(points, rgb, pixel, image, jnp.asarray([c], jnp.int32)))
+  assert np.abs(run(1) - run(2)).max() > 1e-3  # the embedding reaches the output
+  assert np.all(np.isnan(run(-1)))
+  model.class_embed.embedding[...] = jnp.zeros_like(model.class_embed.embedding[...])
+  np.testing.assert_array_equal(run(1), run(2))  # ... and nothing else depends on the class
+
+
 def _asymmetric_shape(rng, n):
-  """An L-shaped bracket with a knob: no rotational symmetry, so every rotation is visible."""
-  a = rng.uniform([-0.3, -0.05, -0.05], [0.3, 0.05, 0.05], (n // 2, 3))
-  b = rng.uniform([-0.3, 0.05, -0.05], [-0.2, 0.35, 0.05], (n // 3, 3))
-  c = rng.uniform([0.1, -0.05, 0.05], [0.2, 0.05, 0.2], (n - n // 2 - n // 3, 3))
-  return np.concatenate([a, b, c]).astype(np.float32)
+  """Points on a box of three unequal sides with a knob on one face: no rotational symmetry.
+
+  Like a normalised object, the surface surrounds the origin, so most cells of a coarse grid
+  hold a point. (A thin bracket through the origin left most cells empty; an empty cell's
+  NOCS can only be learnt through attention to its neighbours, which 50 steps barely start.)
+  """
+  half = np.array([0.3, 0.2, 0.12])
+  m = n - n // 8
+  box = rng.uniform(-half, half, (m, 3))
+  face = rng.integers(0, 3, m)
+  box[np.arange(m), face] = rng.choice([-1.0, 1.0], m) * half[face]
+  knob = rng.uniform([0.3, 0.05, 0.0], [0.4, 0.15, 0.1], (n - m, 3))
+  return np.concatenate([box, knob]).astype(np.float32)
 
 
-# Equirectangular cells are very unequal (tiny at the poles) and this grid learns slower: in
-# 50 steps it reaches ~0.57x of the initial error here, not 0.5x (see the closing note).
-@pytest.mark.parametrize(
-  "grid, factor", [("healpix", 0.5), ("equirectangular", 0.6), ("super_fibonacci", 0.5)]
-)
-def test_smoke_training_halves_anchor_error(grid, factor):
+# Each grid has 48 cells: HEALPix nside 2, a 4 x 12 equirectangular grid, 48 Fibonacci cells.
+# Over seeds 0-3 the error falls to 0.20-0.34x (HEALPix), 0.25-0.40x (equirectangular) and
+# 0.19-0.39x (Super-Fibonacci) of its initial value.
+@pytest.mark.parametrize("grid", ["healpix", "equirectangular", "super_fibonacci"])
+def test_smoke_training_halves_anchor_error(grid):
   cfg = default_config().model
   cfg.update(
     grid=grid,
     nside=2,
-    equirect_shape=(3, 8),
+    equirect_shape=(4, 12),
     fibonacci_cells=48,
     image_features="none",
     point_backbone="none",
@@ -138,4 +183,4 @@ def test_smoke_training_halves_anchor_error(grid, factor):
   for _ in range(50):
     params, opt_state = step(params, opt_state)
   after = float(jax.jit(anchor_error)(params)[0])
-  assert after <= factor * before, (before, after)
+  assert after <= 0.5 * before, (before, after)

@@ -9,9 +9,35 @@ features plus E; attention is what fills them.
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 
 from sphere_jax.models import attention
+
+POS_EMBED_INITS = ("trunc_normal", "anchor_fourier")
+
+
+def anchor_fourier_embedding(key: jax.Array, anchors: np.ndarray, width: int) -> jax.Array:
+  """Random Fourier features of the anchor directions, (M, 3) -> (M, C), unit variance.
+
+  E_m = sqrt(2) [sin(W a_m + b), cos(W a_m + b)], W (C/2, 3) with rows of random direction and
+  norms spread over 1..8 rad per unit chord, so that E_m . E_k is a sum of smooth kernels of
+  the anchors' distance at several scales (Rahimi & Recht 2007). Used only to initialise the
+  learnable embedding: neighbouring anchors start with similar embeddings, so what attention
+  learns for one cell carries over to its neighbours instead of being learnt M times.
+  """
+  if width % 2:
+    raise ValueError(f"anchor_fourier position embedding needs an even width, got {width}")
+  k_dir, k_norm, k_phase = jax.random.split(key, 3)
+  half = width // 2
+  direction = jax.random.normal(k_dir, (half, 3))
+  direction /= jnp.linalg.norm(direction, axis=-1, keepdims=True)
+  norm = jnp.exp(jax.random.uniform(k_norm, (half, 1), minval=0.0, maxval=jnp.log(8.0)))
+  phase = jax.random.uniform(k_phase, (half,), maxval=2 * jnp.pi)
+  angle = jnp.asarray(anchors, jnp.float32) @ (direction * norm).T + phase  # (M, C/2)
+  # A sinusoid of uniform phase has variance 1/2: sqrt(2) x gives each channel unit variance,
+  # the scale of the LayerNormed features it is added to.
+  return jnp.sqrt(2.0) * jnp.concatenate([jnp.sin(angle), jnp.cos(angle)], axis=-1)
 
 
 class EncoderLayer(nnx.Module):
@@ -68,15 +94,35 @@ class SphericalEncoder(nnx.Module):
     attention_name: str = "softmax",
     attention_chunk: int = 512,
     attention_implementation: str = "",
+    pos_embed_init: str = "trunc_normal",
+    anchors: np.ndarray | None = None,
     dtype=jnp.float32,
     rngs: nnx.Rngs,
   ):
+    """Builds the encoder.
+
+    pos_embed_init: 'trunc_normal' (ViT-style, std 0.02: the embedding starts blind to the
+      grid) or 'anchor_fourier' (`anchor_fourier_embedding` of `anchors`, (M, 3)); either way
+      the (M, C) embedding is a free parameter afterwards.
+    """
     attention_fn = attention.get(
       attention_name, chunk=attention_chunk, implementation=attention_implementation
     )
-    # ViT-style initialisation of the learnable embedding.
-    init = jax.nn.initializers.truncated_normal(stddev=0.02)
-    self.pos_embed = nnx.Param(init(rngs.params(), (num_cells, width), jnp.float32))
+    if pos_embed_init == "trunc_normal":
+      init = jax.nn.initializers.truncated_normal(stddev=0.02)
+      pos = init(rngs.params(), (num_cells, width), jnp.float32)
+    elif pos_embed_init == "anchor_fourier":
+      if anchors is None or np.shape(anchors) != (num_cells, 3):
+        raise ValueError(
+          f"pos_embed_init='anchor_fourier' needs anchors of shape ({num_cells}, 3), got "
+          f"{None if anchors is None else np.shape(anchors)}"
+        )
+      pos = anchor_fourier_embedding(rngs.params(), anchors, width)
+    else:
+      raise ValueError(
+        f"pos_embed_init={pos_embed_init!r}: choose one of {', '.join(POS_EMBED_INITS)}"
+      )
+    self.pos_embed = nnx.Param(pos)
     self.layers = nnx.List(
       [
         EncoderLayer(width, num_heads, mlp_ratio, attention_fn, dtype=dtype, rngs=rngs)

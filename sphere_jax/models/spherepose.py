@@ -117,11 +117,24 @@ class SpherePose(nnx.Module):
       attention_name=cfg.attention,
       attention_chunk=cfg.attention_chunk,
       attention_implementation=cfg.attention_implementation,
+      pos_embed_init=cfg.pos_embed_init,
+      anchors=grid_for(*self.grid_key).anchors,
       dtype=dtype,
       rngs=rngs,
     )
+    # NOCS head: one for all categories (the paper's category-agnostic rotation network), or
+    # per class, 3 outputs per category gathered by the instance's class id (AG-Pose / DPDN).
+    if cfg.nocs_head not in ("shared", "per_class"):
+      raise ValueError(f"config.model.nocs_head={cfg.nocs_head!r}: choose one of shared, per_class")
+    self.num_classes = int(cfg.num_classes)
+    self.num_head_classes = self.num_classes if cfg.nocs_head == "per_class" else 1
+    # Optional learned class embedding added to every cell token (empty cells included) before
+    # the encoder, so attention itself can depend on the category.
+    self.class_embed = (
+      nnx.Embed(self.num_classes, c, dtype=dtype, rngs=rngs) if cfg.class_embedding else None
+    )
     self.head_hidden = nnx.Linear(c, c, dtype=dtype, rngs=rngs)
-    self.head_out = nnx.Linear(c, 3, dtype=dtype, rngs=rngs)
+    self.head_out = nnx.Linear(c, 3 * self.num_head_classes, dtype=dtype, rngs=rngs)
 
   @property
   def grid(self) -> grids.SphericalGrid:
@@ -154,17 +167,45 @@ class SpherePose(nnx.Module):
       feats.append(self.point_backbone(points, rgb))
     return jax.nn.gelu(self.fuse(jnp.concatenate(feats, axis=-1)))
 
-  def __call__(self, points, rgb, pixel_index, image) -> jax.Array:
-    """Returns the predicted unit NOCS vectors O: (B, M, 3). Arguments as `point_features`."""
+  @property
+  def uses_category(self) -> bool:
+    return self.num_head_classes > 1 or self.class_embed is not None
+
+  def __call__(self, points, rgb, pixel_index, image, category=None) -> jax.Array:
+    """Returns the predicted unit NOCS vectors O: (B, M, 3).
+
+    Arguments as `point_features`; category: (B,) int 0-based class ids, needed by the
+    per-class head and the class embedding (`uses_category`); an id outside
+    [0, num_classes) then gives NaN, not another class's NOCS.
+    """
+    if self.uses_category and category is None:
+      raise ValueError(
+        "SpherePose: the per_class NOCS head and the class embedding need the instances' "
+        "category ids"
+      )
     feats = self.point_features(points, rgb, pixel_index, image)
     cell_ids = jax.vmap(self.grid.cell_of)(points)
     project = functools.partial(
       projection.project_to_cells, num_cells=self.num_cells, max_radius=self.max_radius
     )
     cells, _ = jax.vmap(project)(points, feats, cell_ids)
+    if self.uses_category:
+      valid = (category >= 0) & (category < self.num_classes)
+      category = jnp.clip(category, 0, self.num_classes - 1)  # in range; NaN marks it below
+    if self.class_embed is not None:
+      cells = cells + self.class_embed(category)[:, None, :]
     x = self.encoder(cells)
-    nocs = self.head_out(jax.nn.gelu(self.head_hidden(x)))
-    return _safe_normalize(nocs.astype(jnp.float32))
+    nocs = self.head_out(jax.nn.gelu(self.head_hidden(x)))  # (B, M, 3 K)
+    if self.num_head_classes > 1:
+      index = category[:, None, None, None]
+      nocs = nocs.reshape(*nocs.shape[:2], self.num_head_classes, 3)
+      nocs = jnp.take_along_axis(nocs, index, axis=2)[:, :, 0]
+    nocs = _safe_normalize(nocs.astype(jnp.float32))
+    if not self.uses_category:
+      return nocs
+    # NaN after the normalisation (which would turn it into 0); where() keeps the gradient of
+    # valid rows clean.
+    return jnp.where(valid[:, None, None], nocs, jnp.nan)
 
 
 class PoseModel(nnx.Module):
@@ -181,6 +222,7 @@ class PoseModel(nnx.Module):
       nsamples=tuple(t.nsamples),
       sa_mlps=tuple(tuple(m) for m in t.sa_mlps),
       fp_mlps=tuple(tuple(m) for m in t.fp_mlps),
+      head_mlp=tuple(t.head_mlp),
       rngs=rngs,
     )
 

@@ -45,17 +45,25 @@ class TSOutput(NamedTuple):
 
 
 class Head(nnx.Module):
-  """Pointwise Dense(256) BN ReLU, Dense(128) BN ReLU, Dropout, Dense(out), per point."""
+  """Pointwise Dense(h1) BN ReLU, Dense(h2) BN ReLU, Dropout, Dense(out), per point.
+
+  VI-Net's widths are (h1, h2) = (256, 128).
+  """
 
   def __init__(
     self,
     in_features: int,
     out_features: int,
     *,
+    hidden: Sequence[int],
     dropout: float,
     zero_last_bias: bool,
     rngs: nnx.Rngs,
   ):
+    if len(hidden) != 2:
+      raise ValueError(f"TSNet head: hidden must hold two widths, got {tuple(hidden)}")
+    h1, h2 = hidden
+
     def dense(a, b, bias_init=None):
       return nnx.Linear(
         a,
@@ -65,12 +73,12 @@ class Head(nnx.Module):
         rngs=rngs,
       )
 
-    self.dense1 = dense(in_features, 256)
-    self.norm1 = nnx.BatchNorm(256, momentum=0.9, epsilon=1e-5, use_fast_variance=False, rngs=rngs)
-    self.dense2 = dense(256, 128)
-    self.norm2 = nnx.BatchNorm(128, momentum=0.9, epsilon=1e-5, use_fast_variance=False, rngs=rngs)
+    self.dense1 = dense(in_features, h1)
+    self.norm1 = nnx.BatchNorm(h1, momentum=0.9, epsilon=1e-5, use_fast_variance=False, rngs=rngs)
+    self.dense2 = dense(h1, h2)
+    self.norm2 = nnx.BatchNorm(h2, momentum=0.9, epsilon=1e-5, use_fast_variance=False, rngs=rngs)
     self.dropout = nnx.Dropout(dropout, rngs=rngs)
-    self.out = dense(128, out_features, nnx.initializers.zeros if zero_last_bias else None)
+    self.out = dense(h2, out_features, nnx.initializers.zeros if zero_last_bias else None)
 
   def __call__(self, x: jax.Array) -> jax.Array:
     """x: (B, N, in_features) -> (B, N, out_features)."""
@@ -92,6 +100,7 @@ class TSNet(nnx.Module):
     nsamples: Sequence[int] = (16, 32),
     sa_mlps: Sequence[Sequence[int]] = ((16, 16, 32), (32, 32, 64), (64, 64, 128), (128, 128, 256)),
     fp_mlps: Sequence[Sequence[int]] = ((256, 256), (256, 256), (256, 256), (512, 512)),
+    head_mlp: Sequence[int] = (256, 128),
     rngs: nnx.Rngs,
   ):
     """Builds the network.
@@ -102,6 +111,8 @@ class TSNet(nnx.Module):
       dropout: dropout rate in both heads (uses the 'dropout' stream of `rngs`, held here).
       npoints, nsamples, sa_mlps, fp_mlps: backbone table (see `PointNet2MSG`); the defaults
         are VI-Net's.
+      head_mlp: the two hidden widths of both heads (VI-Net: 256, 128). They run on every
+        point, so at a small backbone they cost more than the backbone does.
       rngs: parameter initialisation and dropout streams.
     """
     if num_classes < 1:
@@ -118,8 +129,9 @@ class TSNet(nnx.Module):
       rngs=rngs,
     )
     width = self.backbone.out_features
-    self.translation_head = Head(width, 3, dropout=dropout, zero_last_bias=True, rngs=rngs)
-    self.size_head = Head(width, 3 * num_classes, dropout=dropout, zero_last_bias=False, rngs=rngs)
+    head = dict(hidden=tuple(head_mlp), dropout=dropout, rngs=rngs)
+    self.translation_head = Head(width, 3, zero_last_bias=True, **head)
+    self.size_head = Head(width, 3 * num_classes, zero_last_bias=False, **head)
 
   def __call__(self, points: jax.Array, rgb: jax.Array, category: jax.Array) -> TSOutput:
     """Predicts translation and size.

@@ -14,6 +14,7 @@ import jax
 import ml_collections
 import orbax.checkpoint as ocp
 
+from sphere_jax import config as config_lib
 from sphere_jax.train.state import TrainState
 
 BEST_METRIC = "loss"  # lower is better: the smoothed training loss at save time
@@ -96,9 +97,23 @@ def write_config(config: ml_collections.ConfigDict, workdir: str) -> str:
 
 
 def read_config(workdir: str) -> ml_collections.ConfigDict:
-  """The config a workdir was trained with (tuples come back as lists; models accept both)."""
+  """The config a workdir was trained with (tuples come back as lists; models accept both).
+
+  Fields added to the schema after the run was written take their defaults, which keep the
+  behaviour of the code the run was trained with, so older workdirs still load.
+  """
   path = os.path.join(workdir, "config.json")
   if not os.path.exists(path):
     raise FileNotFoundError(f"{path} not found: is {workdir} a sphere-jax training workdir?")
   with open(path) as f:
-    return ml_collections.ConfigDict(json.load(f))
+    saved = json.load(f)
+  return ml_collections.ConfigDict(_laid_over(config_lib.default_config().to_dict(), saved))
+
+
+def _laid_over(base: dict, saved: dict) -> dict:
+  """`saved` laid over `base`, recursively: every saved value wins, missing ones come from base."""
+  out = dict(base)
+  for key, value in saved.items():
+    nested = isinstance(value, dict) and isinstance(base.get(key), dict)
+    out[key] = _laid_over(base[key], value) if nested else value
+  return out

@@ -49,7 +49,7 @@ def compute_losses(model, batch: Batch, key: jax.Array, config: ml_collections.C
   points = normalize_for_rotation(batch.points, batch.translation, batch.size, dt, ds)
 
   rot = model.rotation
-  nocs = rot(points, batch.rgb, batch.pixel_index, batch.image)
+  nocs = rot(points, batch.rgb, batch.pixel_index, batch.image, batch.category)
   target = nocs_targets(rot.anchors, batch.rotation)
   loss_fn = losses.get(config.loss.name)
   corr = jnp.mean(jax.vmap(loss_fn)(nocs, target))
