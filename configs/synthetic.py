@@ -7,9 +7,17 @@ Run (what `python train.py` with no arguments does, then the evaluation):
 Differences from the paper config (configs/real275.py), all for CPU time: fewer points and
 cells (N = 512, nside 4 -> M = 192), a narrower 2-layer encoder, no ColorPointNet++ (its
 quarter-width table is kept for `--config.model.point_backbone=colorpointnet2`), a
-quarter-width t/s net, and no DINOv2 (random ViT weights carry no
+quarter-width t/s net with quarter-width heads, and no DINOv2 (random ViT weights carry no
 information, and no pretrained weights ship with the project). Training samples come from
 record shards written once after generation, so no PNG is decoded per step.
+
+Without DINOv2 a cell knows only its point's colour and radius, nothing of which category or
+part it shows, so the rotation network is told the category: a per-class NOCS head
+(`model.nocs_head`, 3 outputs per category as AG-Pose / DPDN) and a class embedding added to
+every cell token (`model.class_embedding`). Measured on this split at 3300 steps (10deg5cm,
+class mean): 26.1 with the paper's shared head and a trunc-normal position embedding, 32.2
+with the default anchor-Fourier embedding, 42.6 adding the per-class head, 46.6 adding the
+class embedding.
 """
 
 from sphere_jax.config import default_config
@@ -34,6 +42,8 @@ def get_config():
   # ColorPointNet++ costs ~60% of a CPU step even at quarter width; the paper's ablation
   # (Table ablation_feat_point) loses 2.3 points of 5deg2cm without it.
   m.point_backbone = "none"
+  m.nocs_head = "per_class"
+  m.class_embedding = True
   m.width = 64
   m.num_layers = 2
   m.num_heads = 4
@@ -51,7 +61,7 @@ def get_config():
 
   t = c.train
   t.batch_size = 16
-  t.num_steps = 2400
+  t.num_steps = 3300
   t.warmup_steps = 200
   t.log_every = 50
   t.checkpoint_every = 500

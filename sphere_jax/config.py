@@ -70,9 +70,10 @@ def model_config() -> ml_collections.ConfigDict:
   m.attention = "softmax"  # softmax | chunked | linear
   m.attention_chunk = 512  # query chunk for the memory-efficient path
   m.attention_implementation = ""  # '' (XLA) | cudnn, passed to jax.nn.dot_product_attention
-  # Initial value of the learnable (M, C) position embedding: trunc_normal (ViT-style, std
-  # 0.02) | anchor_fourier (random Fourier features of the anchor directions).
-  m.pos_embed_init = "trunc_normal"
+  # Initial value of the learnable (M, C) position embedding (the paper leaves it open):
+  # anchor_fourier (random Fourier features of the anchor directions: neighbouring cells start
+  # alike, so empty cells learn from their neighbours sooner) | trunc_normal (ViT-style).
+  m.pos_embed_init = "anchor_fourier"
   # NOCS head: shared (category-agnostic, the paper) | per_class (3 outputs per category).
   m.nocs_head = "shared"
   m.class_embedding = False  # add a learned class embedding to every cell token

@@ -173,14 +173,17 @@ def test_config_of_an_older_workdir_gains_new_fields_with_their_defaults(tmp_pat
   from sphere_jax.config import default_config
 
   saved = default_config().to_dict()
-  del saved["model"]["pos_embed_init"], saved["model"]["tsnet"]["head_mlp"]
+  for key in ("pos_embed_init", "nocs_head", "class_embedding"):
+    del saved["model"][key]
+  del saved["model"]["tsnet"]["head_mlp"]
   saved["model"]["width"] = 48
   saved["model"]["tsnet"]["npoints"] = [32, 16]
   saved["extra"] = {"note": "from a fork"}
   with open(tmp_path / "config.json", "w") as f:
     json.dump(saved, f)
   config = ckpt_lib.read_config(str(tmp_path))
-  assert config.model.pos_embed_init == "trunc_normal"  # what older code did
+  # What older code built.
   assert tuple(config.model.tsnet.head_mlp) == (256, 128)
+  assert config.model.nocs_head == "shared" and config.model.class_embedding is False
   assert config.model.width == 48 and list(config.model.tsnet.npoints) == [32, 16]
   assert config.extra.note == "from a fork"

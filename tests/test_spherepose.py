@@ -133,10 +133,11 @@ def _asymmetric_shape(rng, n):
 
 
 # Each grid has 48 cells: HEALPix nside 2, a 4 x 12 equirectangular grid, 48 Fibonacci cells.
-# Over seeds 0-3 the error falls to 0.20-0.34x (HEALPix), 0.25-0.40x (equirectangular) and
-# 0.19-0.39x (Super-Fibonacci) of its initial value.
+# Over seeds 0-3 the error falls to 0.07-0.14x of its initial value from the default
+# anchor-Fourier position embedding, and to 0.19-0.40x from the ViT-style trunc-normal one.
+@pytest.mark.parametrize("pos_embed_init", ["anchor_fourier", "trunc_normal"])
 @pytest.mark.parametrize("grid", ["healpix", "equirectangular", "super_fibonacci"])
-def test_smoke_training_halves_anchor_error(grid):
+def test_smoke_training_halves_anchor_error(grid, pos_embed_init):
   cfg = default_config().model
   cfg.update(
     grid=grid,
@@ -148,6 +149,7 @@ def test_smoke_training_halves_anchor_error(grid):
     width=64,
     num_layers=2,
     num_heads=4,
+    pos_embed_init=pos_embed_init,
   )
   rng = np.random.default_rng(0)
   shape = _asymmetric_shape(rng, 256)

@@ -99,8 +99,10 @@ def write_config(config: ml_collections.ConfigDict, workdir: str) -> str:
 def read_config(workdir: str) -> ml_collections.ConfigDict:
   """The config a workdir was trained with (tuples come back as lists; models accept both).
 
-  Fields added to the schema after the run was written take their defaults, which keep the
-  behaviour of the code the run was trained with, so older workdirs still load.
+  Fields added to the schema after the run was written take their defaults, so older workdirs
+  still load: those of layers default to what older code built (`model.tsnet.head_mlp`,
+  `model.nocs_head`, `model.class_embedding`), and `model.pos_embed_init` only sets a starting
+  value that the restored parameters replace.
   """
   path = os.path.join(workdir, "config.json")
   if not os.path.exists(path):
