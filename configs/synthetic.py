@@ -17,7 +17,8 @@ part it shows, so the rotation network is told the category: a per-class NOCS he
 every cell token (`model.class_embedding`). Measured on this split at 3300 steps (10deg5cm,
 class mean): 26.1 with the paper's shared head and a trunc-normal position embedding, 32.2
 with the default anchor-Fourier embedding, 42.6 adding the per-class head, 46.6 adding the
-class embedding.
+class embedding, 49.6 at learning rate 2e-3 instead of 1e-3 (4 encoder layers or
+ColorPointNet++ in the same time were no better); the default trains 3600 steps at 2e-3.
 """
 
 from sphere_jax.config import default_config
@@ -61,7 +62,8 @@ def get_config():
 
   t = c.train
   t.batch_size = 16
-  t.num_steps = 3300
+  t.num_steps = 3600
+  t.learning_rate = 2e-3
   t.warmup_steps = 200
   t.log_every = 50
   t.checkpoint_every = 500
