@@ -14,11 +14,12 @@ record shards written once after generation, so no PNG is decoded per step.
 Without DINOv2 a cell knows only its point's colour and radius, nothing of which category or
 part it shows, so the rotation network is told the category: a per-class NOCS head
 (`model.nocs_head`, 3 outputs per category as AG-Pose / DPDN) and a class embedding added to
-every cell token (`model.class_embedding`). Measured on this split at 3300 steps (10deg5cm,
-class mean): 26.1 with the paper's shared head and a trunc-normal position embedding, 32.2
-with the default anchor-Fourier embedding, 42.6 adding the per-class head, 46.6 adding the
-class embedding, 49.6 at learning rate 2e-3 instead of 1e-3 (4 encoder layers or
-ColorPointNet++ in the same time were no better); the default trains 3600 steps at 2e-3.
+every cell token (`model.class_embedding`). Measured at 3300 steps (10deg5cm, class mean, on
+an earlier version of the synthetic split): 26.1 with the paper's shared head and a
+trunc-normal position embedding, 32.2 with the default anchor-Fourier embedding, 42.6 adding
+the per-class head, 46.6 adding the class embedding, 49.6 at learning rate 2e-3 instead of
+1e-3 (4 encoder layers or ColorPointNet++ in the same time were no better). The default
+trains 3600 steps at 2e-3: 50.1 (README "Results").
 """
 
 from sphere_jax.config import default_config
