@@ -4,8 +4,10 @@ embedding enters, parameter counts, and the attention switches."""
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from flax import nnx
 
+from sphere_jax.geometry import grids
 from sphere_jax.models import encoder as encoder_lib
 from sphere_jax.models.attention import get as get_attention
 from sphere_jax.models.spherepose import count_params
@@ -131,8 +133,6 @@ def test_linear_encoder_is_finite_and_differs_from_softmax():
 
 def test_anchor_fourier_embedding_is_a_smooth_function_of_the_anchors():
   """The 'anchor_fourier' start: unit-variance channels, similarity falling with anchor angle."""
-  from sphere_jax.geometry import grids
-
   anchors = grids.get("healpix", nside=4).anchors  # (192, 3)
   key = jax.random.key(3)
   emb = np.asarray(encoder_lib.anchor_fourier_embedding(key, anchors, 128), np.float64)
@@ -156,8 +156,6 @@ def test_anchor_fourier_embedding_is_a_smooth_function_of_the_anchors():
 
 
 def test_position_embedding_init_rejects_bad_arguments():
-  import pytest
-
   with pytest.raises(ValueError, match="anchors of shape"):
     encoder_lib.SphericalEncoder(48, 16, 1, 4, 4, pos_embed_init="anchor_fourier", rngs=nnx.Rngs(0))
   with pytest.raises(ValueError, match="pos_embed_init='sinusoid'"):

@@ -118,7 +118,7 @@ class SpherePose(nnx.Module):
       attention_chunk=cfg.attention_chunk,
       attention_implementation=cfg.attention_implementation,
       pos_embed_init=cfg.pos_embed_init,
-      anchors=grid_for(*self.grid_key).anchors,
+      anchors=self.grid.anchors,
       dtype=dtype,
       rngs=rngs,
     )
