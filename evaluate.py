@@ -6,14 +6,19 @@ python evaluate.py --config configs/real275.py --checkpoint workdirs/real275
 
 # any folder of standard NOCS result pickles (ours or another method's)
 python evaluate.py --results path/to/results --out metrics.json [--dataset housecat6d]
+
+Without --step the newest checkpoint that reads is used (a damaged newer one is named in a
+warning and kept). The config is checked before any work; errors end with one short message
+(--traceback for the full trace).
 """
 
 import os
-import pickle
 import time
 
 from absl import app, flags
 from ml_collections import config_flags
+
+from sphere_jax import logs
 
 _CONFIG = config_flags.DEFINE_config_file(
   "config", None, "Config file; default: the workdir's own config.json.", lock_config=True
@@ -36,14 +41,20 @@ def score_results(results_dir: str, dataset: str, out_dir: str, name: str = "our
   metrics = results_io.evaluate_folder(results_dir, dataset=dataset)
   # NOCS-protocol folders may be CAMERA25 or REAL275: only HouseCat6D's baseline is certain.
   baselines = report.PUBLISHED.get("housecat6d") if dataset == "housecat6d" else None
-  return metrics, report.write_report(metrics, out_dir, name=name, baselines=baselines)
+  masks = "gt" if dataset == "housecat6d" else None  # HouseCat6D's protocol: GT instance masks
+  return metrics, report.write_report(metrics, out_dir, name=name, masks=masks, baselines=baselines)
 
 
 def evaluate_workdir(workdir: str, config, out_dir: str, step, max_images, overlays):
+  from sphere_jax.config import validate
   from sphere_jax.data import datasets
+  from sphere_jax.data.formats import safe_pickle
   from sphere_jax.eval import report, results_io, runner, visualize
   from sphere_jax.inference import Predictor
+  from sphere_jax.train.checkpoint import read_config
 
+  config = read_config(workdir) if config is None else config
+  validate(config)  # before loading anything: a bad value is named, not met deep in a model
   predictor = Predictor.from_checkpoint(workdir, step=step, config=config)
   config = predictor.config
   source = datasets.test_source(config)
@@ -72,6 +83,7 @@ def evaluate_workdir(workdir: str, config, out_dir: str, step, max_images, overl
     metrics,
     out_dir,
     name=f"sphere-jax ({config.data.name})",
+    masks=stats.masks,  # a GT-mask run's rows say "(GT masks)"
     baselines=baselines,
     nocs_error=errors,
   )
@@ -79,8 +91,8 @@ def evaluate_workdir(workdir: str, config, out_dir: str, step, max_images, overl
     shown = [source[i] for i in range(min(overlays, stats.images))]
     results = []
     for image in shown:
-      with open(os.path.join(results_dir, image.name), "rb") as f:
-        results.append(pickle.load(f))
+      path = os.path.join(results_dir, image.name)
+      results.append(safe_pickle.read(path, what="result file"))
     visualize.write_pose_images(
       results,
       [im.rgb for im in shown],
@@ -94,6 +106,10 @@ def evaluate_workdir(workdir: str, config, out_dir: str, step, max_images, overl
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  logs.run_main(_evaluate)
+
+
+def _evaluate():
   if _RESULTS.value:
     out = _OUT.value or os.path.join(_RESULTS.value, "metrics.json")
     out_dir = os.path.dirname(os.path.abspath(out))
@@ -104,7 +120,7 @@ def main(argv):
     return
   workdir = _WORKDIR.value or _CHECKPOINT.value
   if not workdir:
-    raise app.UsageError("pass --workdir (or --checkpoint) DIR, or --results DIR")
+    raise ValueError("pass --workdir (or --checkpoint) DIR, or --results DIR")
   out_dir = _OUT.value or os.path.join(workdir, "eval")
   files = evaluate_workdir(
     workdir, _CONFIG.value, out_dir, _STEP.value, _MAX_IMAGES.value, _OVERLAYS.value

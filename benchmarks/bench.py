@@ -1,4 +1,4 @@
-"""Performance figures of sphere-jax (issue 6): compile time, throughput, memory, FLOPs, roofline.
+"""Performance figures of sphere-jax: compile time, throughput, memory, FLOPs, roofline.
 
   python benchmarks/bench.py --config paper --batch 8 --json bench.json --markdown bench.md
   python benchmarks/bench.py --config configs/synthetic.py --quick

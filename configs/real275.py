@@ -1,9 +1,18 @@
 """SpherePose on REAL275, the paper's main setting (CAMERA25 + REAL275 train mixed 3:1).
 
+Every choice of this paper path, with the paper's words or the predecessor file it follows and
+the switch that changes it, is tabled in docs/fidelity.md.
+
 Run:
   python train.py --config configs/real275.py --config.data.root=data/NOCS \
       --config.model.dinov2.checkpoint=weights/dinov2_vits14_pretrain.pth
   python evaluate.py --workdir workdirs/real275
+
+Test detections are DPDN's Mask R-CNN segmentation results (paper §4.1: "the same instance
+segmentation masks as DPDN"), read from data/NOCS/segmentation_results/test_trainedwithMask
+(DPDN's folder name; AG-Pose's download names the same files REAL275:
+--config.data.test_results=REAL275). --config.data.test_masks=gt scores ground-truth masks
+instead; its tables then say "GT masks".
 """
 
 from sphere_jax.config import default_config
@@ -15,5 +24,13 @@ def get_config():
   c.data.name = "real275"
   c.data.root = "data/NOCS"
   c.data.fill_holes = True  # REAL depth hole filling, as the predecessors do for REAL275
+  # CAMERA training depth filled too (AG-Pose provider/nocs_dataset.py, VI-Net
+  # provider/dataset.py when training for REAL275: composed depth, then fill_missing).
+  c.data.fill_holes_camera = True
   c.data.mix_ratio = (3, 1)
+  c.data.test_masks = "mrcnn"
+  c.data.test_results = "test_trainedwithMask"  # Self-DPDN provider/dataset.py TestDataset
+  # Per-category NOCS head picked by class id (DPDN model/modules.py, AG-Pose
+  # model/Net_modules.py), the NOCS predictor the paper says it follows (§3.2).
+  c.model.nocs_head = "per_class"
   return c

@@ -42,7 +42,7 @@ def get_config():
   m.nside = 4
   m.image_features = "none"
   # ColorPointNet++ costs ~60% of a CPU step even at quarter width; the paper's ablation
-  # (Table ablation_feat_point) loses 2.3 points of 5deg2cm without it.
+  # (point-backbone table) loses 2.3 points of 5deg2cm without it.
   m.point_backbone = "none"
   m.nocs_head = "per_class"
   m.class_embedding = True
@@ -60,11 +60,16 @@ def get_config():
   # skip colour jitter (half the CPU cost of a training sample).
   m.crop_size = 32
   c.augment.color_jitter = (0.0, 0.0, 0.0, 0.0)
+  c.augment.rgb_noise = "none"  # image noise: the same reasoning as the colour jitter
 
   t = c.train
   t.batch_size = 16
   t.num_steps = 3600
   t.learning_rate = 2e-3
+  # The CPU recipe was tuned with optax's Adam defaults, not the paper configs' VI-Net settings
+  # (b1 0.5, eps 1e-6, docs/fidelity.md): a short run at 2e-3 wants the usual momentum.
+  t.b1 = 0.9
+  t.eps = 1e-8
   t.warmup_steps = 200
   t.log_every = 50
   t.checkpoint_every = 500

@@ -1,6 +1,7 @@
 """Inference: RGB-D image + instance masks -> per-instance rotation, translation and size.
 
-The pipeline of the paper (§3.4) with VI-Net's test-time conventions (predecessors §1.2):
+The pipeline of the paper (§3.3, Inference) with VI-Net's test-time conventions
+(docs/conventions.md#points-and-normalisation):
   points centred at their centroid -> t/s network -> t_hat, s_hat (absolute, metres)
   -> p' = (p - t_hat) / ||s_hat|| -> rotation network -> NOCS O (M, 3)
   -> R from anchors A ~ R O by Umeyama inside RANSAC.
@@ -101,7 +102,9 @@ class Predictor:
         checkpoint; a mismatch raises ValueError naming the checkpoint).
     """
     config = ckpt_lib.read_config(workdir) if config is None else config
-    model = state_lib.build_model(config)
+    # The frozen DINOv2 comes from the checkpoint (TrainState.frozen), not the .pth the run was
+    # trained from: a copied workdir evaluates without it.
+    model = state_lib.build_model(config, pretrained=False)
     model_def, state, _ = state_lib.create_train_state(config, model)
     sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
     checkpointer = ckpt_lib.Checkpointer(f"{workdir}/checkpoints", every=1, keep=1, with_data=False)
@@ -139,23 +142,38 @@ class Predictor:
     class_ids,
     *,
     symmetric=None,
+    depth_scale: float = 1.0,
   ) -> list[PosePrediction | None]:
     """Poses of the masked instances of one RGB-D image.
 
     Args:
-      rgb: (H, W, 3) uint8 RGB. depth: (H, W) float metres (0 = invalid).
-      intrinsics: (fx, fy, cx, cy). masks: (K, H, W) bool. class_ids: (K,) 0-based.
+      rgb: (H, W, 3) uint8 RGB.
+      depth: (H, W) depth; depth * depth_scale is metres. Pixels that are 0, negative, NaN or
+        inf carry no measurement and are dropped (a pixel with inf depth gives the same pose as
+        one with 0).
+      intrinsics: (fx, fy, cx, cy) in pixels, finite, fx and fy > 0.
+      masks: (K, H, W) bool, one mask per instance (a single (H, W) mask is refused: pass
+        mask[None]).
+      class_ids: (K,) 0-based class indices, in 0..config.model.num_classes - 1.
+      symmetric: optional (K,) bool.
+      depth_scale: metres per depth unit: 0.001 for raw uint16 millimetre PNGs. A masked depth
+        whose median is above MAX_MEDIAN_DEPTH metres is refused as unscaled millimetres.
     Returns:
       one entry per mask: a PosePrediction without batch axis, or None when the mask has 16
       valid depth pixels or fewer.
+    Raises:
+      ValueError: naming the argument for any of the above that does not hold.
     """
-    rgb, depth, masks = np.asarray(rgb), np.asarray(depth, np.float32), np.asarray(masks, bool)
-    if rgb.ndim != 3 or rgb.shape[-1] != 3 or rgb.dtype != np.uint8:
-      raise ValueError(f"rgb must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
-    if depth.shape != rgb.shape[:2] or masks.shape[1:] != rgb.shape[:2]:
-      raise ValueError(
-        f"depth {depth.shape} and masks {masks.shape} must match the image {rgb.shape[:2]}"
-      )
+    rgb, depth, intrinsics, masks, class_ids, symmetric = check_image_inputs(
+      rgb,
+      depth,
+      intrinsics,
+      masks,
+      class_ids,
+      symmetric,
+      num_classes=int(self.config.model.num_classes),
+      depth_scale=depth_scale,
+    )
     samples, slots = [], []
     for j, mask in enumerate(masks):
       ys, xs = np.nonzero(mask)
@@ -167,13 +185,13 @@ class Predictor:
         rgb=rgb,
         depth=depth,
         mask=mask,
-        intrinsics=np.asarray(intrinsics, np.float32),
+        intrinsics=intrinsics,
         bbox=np.array([ys.min(), xs.min(), ys.max() + 1, xs.max() + 1], np.int32),
         category=int(class_ids[j]),
         rotation=np.eye(3, dtype=np.float32),
         translation=np.zeros(3, np.float32),
         size=np.zeros(3, np.float32),
-        symmetric=bool(symmetric[j]) if symmetric is not None else False,
+        symmetric=bool(symmetric[j]),
         handle_visible=True,
       )
       s = sample_lib.sample_for_test(
@@ -186,6 +204,60 @@ class Predictor:
       return [None] * len(slots)
     out = self.predict_samples(samples)
     return [None if i is None else PosePrediction(*(f[i] for f in out)) for i in slots]
+
+
+# A masked depth whose median is above this many metres is not metric: raw uint16 millimetres
+# (an object at 0.5 m reads 500). NOCS, REAL275 and HouseCat6D objects lie within ~0.3-5 m.
+MAX_MEDIAN_DEPTH = 20.0
+
+
+def check_image_inputs(
+  rgb, depth, intrinsics, masks, class_ids, symmetric, *, num_classes: int, depth_scale: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+  """`Predictor.predict`'s argument checks; returns (rgb, metric depth with 0 where invalid,
+  intrinsics (4,) float32, masks (K, H, W) bool, class_ids (K,) int, symmetric (K,) bool)."""
+  rgb, masks = np.asarray(rgb), np.asarray(masks, bool)
+  if rgb.ndim != 3 or rgb.shape[-1] != 3 or rgb.dtype != np.uint8:
+    raise ValueError(f"rgb must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
+  image = rgb.shape[:2]
+  if masks.ndim != 3:
+    raise ValueError(
+      f"masks must be (num_instances, H, W) bool, got shape {masks.shape}"
+      + ("; for one instance pass mask[None]" if masks.shape == image else "")
+    )
+  depth = np.asarray(depth)
+  if depth.shape != image or masks.shape[1:] != image:
+    raise ValueError(
+      f"depth {depth.shape} and masks {masks.shape[1:]} must match the image {image}"
+    )
+  if not (np.isfinite(depth_scale) and depth_scale > 0):
+    raise ValueError(f"depth_scale must be a positive number, got {depth_scale}")
+  with np.errstate(invalid="ignore", over="ignore"):
+    depth = depth.astype(np.float32) * np.float32(depth_scale)
+    depth = np.where(np.isfinite(depth) & (depth > 0), depth, np.float32(0))  # invalid -> 0
+  measured = depth[np.any(masks, axis=0) & (depth > 0)]
+  if measured.size and np.median(measured) > MAX_MEDIAN_DEPTH:
+    raise ValueError(
+      f"depth looks like millimetres: its median under the masks is {np.median(measured):.0f} m "
+      f"(> {MAX_MEDIAN_DEPTH:.0f} m); divide it by 1000 or pass depth_scale=0.001"
+    )
+  k = np.asarray(intrinsics, np.float64)
+  if k.shape != (4,) or not np.all(np.isfinite(k)) or k[0] <= 0 or k[1] <= 0:
+    raise ValueError(
+      f"intrinsics must be (fx, fy, cx, cy), finite, with fx, fy > 0; got {k.tolist()}"
+    )
+  num = len(masks)
+  ids = np.asarray(class_ids)
+  if ids.shape != (num,):
+    raise ValueError(
+      f"class_ids has shape {ids.shape} but masks has {num} instances: one class per mask"
+    )
+  if num and (ids.dtype.kind not in "iu" or ids.min() < 0 or ids.max() >= num_classes):
+    raise ValueError(f"class_ids must be integers in 0..{num_classes - 1}, got {ids.tolist()}")
+  sym = np.zeros(num, bool) if symmetric is None else np.asarray(symmetric, bool)
+  if sym.shape != (num,):
+    raise ValueError(f"symmetric has shape {sym.shape} but masks has {num} instances")
+  return rgb, depth, k.astype(np.float32), masks, ids, sym
 
 
 def pose_matrices(pred: PosePrediction) -> tuple[np.ndarray, np.ndarray]:

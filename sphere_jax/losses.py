@@ -2,7 +2,7 @@
 
 Each loss maps (pred (M, 3), target (M, 3)) to the mean over the M rows of a per-row penalty of
 the error e_m = |pred_m - target_m| (L1 or L2 norm). The main loss is `hyperbolic_l2`, the paper's
-Eq. `eq:loss_corr` (the 9th numbered equation of the tex): mean_m arcosh(1 + |O_m - O_gt,m|_2).
+Eq. 9: mean_m arcosh(1 + |O_m - O_gt,m|_2).
 Per example: callers `jax.vmap` over the batch.
 
 A research fork adds a loss in one function:
@@ -120,5 +120,5 @@ def l2(pred: jax.Array, target: jax.Array) -> jax.Array:
 
 @register("hyperbolic_l2")
 def hyperbolic_l2(pred: jax.Array, target: jax.Array) -> jax.Array:
-  """mean_m arcosh(1 + |pred_m - target_m|_2): the paper's correspondence loss (eq:loss_corr)."""
+  """mean_m arcosh(1 + |pred_m - target_m|_2): the paper's correspondence loss (Eq. 9)."""
   return jnp.mean(arcosh1p(_l2_norm(_difference(pred, target))))

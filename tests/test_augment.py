@@ -3,6 +3,7 @@
 import colorsys
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -89,19 +90,6 @@ def test_perturb_rotation_consistency_property(seed, max_deg):
     object_frame(s.points, s.rotation, s.translation),
     atol=3e-6,
   )
-
-
-def test_perturb_scale_scales_object_axes_and_size():
-  s = make_sample(3)
-  out = augment.perturb_scale(s, np.random.default_rng(0), 0.8, 1.2)
-  k = out.size / s.size
-  assert ((k >= 0.8) & (k <= 1.2)).all()
-  np.testing.assert_allclose(
-    object_frame(out.points, s.rotation, s.translation),
-    object_frame(s.points, s.rotation, s.translation) * k,
-    atol=2e-6,
-  )
-  np.testing.assert_array_equal(out.rotation, s.rotation)
 
 
 def test_jitter_points_is_clipped_gaussian():
@@ -252,7 +240,30 @@ def test_augment_train_with_the_default_config():
   assert r[0, 0] + r[2, 2] >= 0 and abs(r[2, 0] - r[0, 2]) < 1e-5
   assert not np.array_equal(out.image, s.image)  # colour jitter ran
   # Switches off: identity.
-  off = augment.AugmentConfig(rotation_deg=0, point_jitter=0, color_jitter=None, canonicalize=False)
+  off = augment.AugmentConfig(
+    rotation_deg=0, point_jitter=0, color_jitter=None, canonicalize=False, rgb_noise="none"
+  )
   same = augment.augment_train(s, np.random.default_rng(0), off)
   for a, b in zip(same, s):
     np.testing.assert_array_equal(a, b)
+
+
+def test_rgb_noise_modes():
+  s = make_sample(4)
+  run = lambda mode, synthetic: augment.augment_train(
+    s, np.random.default_rng(0), augment.AugmentConfig(rgb_noise=mode), synthetic=synthetic
+  )
+  none, full = run("none", True), run("all", False)
+  assert not np.array_equal(none.image, full.image)  # the noise ran on a non-synthetic sample
+  for a, b in zip(run("synthetic", False), none):  # VI-Net: real images get none
+    np.testing.assert_array_equal(a, b)
+  for a, b in zip(run("synthetic", True), full):
+    np.testing.assert_array_equal(a, b)
+  assert default_config().augment.rgb_noise == "all"  # AG-Pose: every training image
+  from sphere_jax.config import CHOICES
+
+  assert set(CHOICES["augment.rgb_noise"]) == set(augment.RGB_NOISE_MODES)  # validated early
+  bad = default_config().augment
+  bad.rgb_noise = "camera"
+  with pytest.raises(ValueError, match="augment.rgb_noise"):
+    augment.AugmentConfig.from_config(bad)

@@ -1,17 +1,23 @@
-"""Tests of sphere_jax/train/checkpoint.py and loop.py: SIGKILL + resume, the non-finite stop.
+"""Tests of sphere_jax/train/checkpoint.py, resume.py and loop.py: SIGKILL + resume, failed and
+changed resumes, damaged checkpoints, full disks, the non-finite stop.
 
 The resume test runs train.py's main() in subprocesses (tests/train_worker.py), kills one run
 with SIGKILL once its step-4 checkpoint is on disk, resumes it with --resume and compares it
 with an uninterrupted run of the same 8 steps. The compilation cache the runs share makes them
-execute the same executable, so the comparison is bitwise.
+execute the same executable, so the comparison is bitwise. The fault tests work on copies of
+the uninterrupted run's workdir and compare every file before and after.
 """
 
+import hashlib
 import json
 import os
+import re
+import shutil
 import signal
 import subprocess
 import sys
 import time
+import warnings
 
 import jax
 import numpy as np
@@ -94,7 +100,13 @@ def test_sigkill_and_resume_is_bitwise_identical(base, tmp_path):
   data_state = os.path.join(ckpt_dir, "4", "data", "process_0-of-1.json")
   assert os.path.getsize(data_state) > 0
 
-  train_worker.run_train(base, killed, "--resume")
+  # The resume leaves --config out: the workdir's config.json is the base (the default config
+  # file, configs/synthetic.py, builds another model), and a flag given is printed as a diff.
+  done = train_worker.run_train(base, killed, "--resume", "--config.train.keep_checkpoints=4",
+                                config=False)  # fmt: skip
+  assert f"resuming {killed} with its config.json" in done.stdout
+  assert "train.keep_checkpoints: 3 -> 4" in done.stdout
+  assert ckpt_lib.read_config(killed).train.keep_checkpoints == 4
 
   resumed, uninterrupted = _restore(root, killed, 8), _restore(root, full, 8)
   assert int(resumed.step) == 8
@@ -151,11 +163,17 @@ def test_non_finite_loss_stops_the_run_and_keeps_the_last_good_checkpoint(
 
   monkeypatch.setattr(loop.parallel, "shard_batch", poisoned_shard_batch)
   workdir = str(tmp_path / "nan")
-  with pytest.raises(loop.NonFiniteLossError, match=r"non-finite s loss at step 3") as info:
+  # The 4th batch's update is step 4, as metrics.jsonl counts (its line 'step': 4 would be the
+  # one after 4 updates); the log holds steps 1-3, all finite.
+  with pytest.raises(loop.NonFiniteLossError, match=r"non-finite s loss at step 4 ") as info:
     loop.train(config, workdir, progress=False)
-  assert (info.value.step, info.value.terms, info.value.checkpoint_step) == (3, ["s"], 2)
+  assert (info.value.step, info.value.terms, info.value.checkpoint_step) == (4, ["s"], 2)
   assert "the last good checkpoint is step 2" in str(info.value)
   assert len(calls) == 4  # the run stopped at the first check after the bad step
+  with open(os.path.join(workdir, "metrics.jsonl")) as f:
+    logged = [json.loads(line) for line in f]
+  assert [r["step"] for r in logged] == [1, 2, 3]
+  assert all(np.isfinite(r["s"]) for r in logged)
   steps = sorted(d for d in os.listdir(os.path.join(workdir, "checkpoints")) if d.isdigit())
   assert steps == ["2"]
   state = _restore(root, workdir, 2)
@@ -187,3 +205,135 @@ def test_config_of_an_older_workdir_gains_new_fields_with_their_defaults(tmp_pat
   assert config.model.nocs_head == "shared" and config.model.class_embedding is False
   assert config.model.width == 48 and list(config.model.tsnet.npoints) == [32, 16]
   assert config.extra.note == "from a fork"
+
+
+def _snapshot(folder: str) -> dict[str, tuple[int, int, str]]:
+  """Every file under `folder`: (size, mtime in ns, sha256), and every directory."""
+  out = {}
+  for path, dirs, files in os.walk(folder):
+    for d in dirs:
+      out[os.path.relpath(os.path.join(path, d), folder) + "/"] = (0, 0, "")
+    for name in files:
+      full = os.path.join(path, name)
+      with open(full, "rb") as f:
+        digest = hashlib.sha256(f.read()).hexdigest()
+      st = os.stat(full)
+      out[os.path.relpath(full, folder)] = (st.st_size, st.st_mtime_ns, digest)
+  return out
+
+
+def _copy_of_trained(base, tmp_path, name="copy") -> str:
+  copy = str(tmp_path / name)
+  shutil.copytree(train_worker.trained_workdir(base), copy)
+  return copy
+
+
+def test_resume_with_another_model_width_is_refused_and_writes_nothing(base, tmp_path):
+  workdir = _copy_of_trained(base, tmp_path)
+  before = _snapshot(workdir)
+  with open(os.path.join(workdir, "config.json"), "rb") as f:
+    config_bytes = f.read()
+  done = train_worker.run_train(
+    base, workdir, "--resume", "--config.model.width=48", config=False, check=False
+  )
+  assert done.returncode == 1
+  lines = done.stderr.strip().split("\n")
+  assert len(lines) <= 8, done.stderr  # a few lines, not a traceback
+  assert any("model.width: 32 -> 48" in line for line in lines), done.stderr
+  assert "cannot resume" in done.stderr and "Traceback" not in done.stderr
+  with open(os.path.join(workdir, "config.json"), "rb") as f:
+    assert f.read() == config_bytes
+  assert _snapshot(workdir) == before
+
+
+def test_loop_resume_with_another_model_writes_nothing(base, tmp_path):
+  """Past the CLI's check (a config that differs in the model): the restore fails first."""
+  workdir = _copy_of_trained(base, tmp_path)
+  before = _snapshot(workdir)
+  config = train_worker.tiny_config(train_worker.synthetic_root(base))
+  config.model.tsnet.head_mlp = (16, 8)  # another t/s head: other parameter shapes
+  with pytest.raises(ckpt_lib.CheckpointMismatchError, match="does not match this config"):
+    loop.train(config, workdir, resume=True, progress=False)
+  assert _snapshot(workdir) == before
+
+
+def _damage_arrays(workdir: str, step: int) -> None:
+  data = os.path.join(workdir, "checkpoints", str(step), "state", "ocdbt.process_0", "d")
+  for name in os.listdir(data):
+    with open(os.path.join(data, name), "r+b") as f:
+      f.truncate(100)
+
+
+# A failed restore's abandoned orbax reads must not surface as "Event loop is closed" noise.
+@pytest.mark.filterwarnings("error::pytest.PytestUnraisableExceptionWarning")
+def test_damaged_latest_checkpoint_falls_back_for_evaluation_and_resume(base, tmp_path):
+  from sphere_jax.inference import Predictor
+
+  root = train_worker.synthetic_root(base)
+  workdir = _copy_of_trained(base, tmp_path)
+  _damage_arrays(workdir, 8)
+  bad = os.path.join(workdir, "checkpoints", "8")
+  with pytest.warns(ckpt_lib.CorruptCheckpointWarning, match=f"checkpoint {bad} is damaged"):
+    predictor = Predictor.from_checkpoint(workdir)
+  want = _restore(root, train_worker.trained_workdir(base), 4)
+  for got, expected in zip(jax.tree.leaves(predictor._weights[0]), jax.tree.leaves(want.params)):
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(expected))
+  # An explicit step does not fall back: the error names the checkpoint and the array file.
+  with pytest.raises(ckpt_lib.CheckpointError, match=rf"{bad} is damaged: .*Error reading"):
+    Predictor.from_checkpoint(workdir, step=8)
+  assert os.path.isdir(bad)  # never deleted
+
+  # Resume: the newest intact checkpoint; the damaged one is moved aside, not deleted (the
+  # resumed run writes step 8 again). stop_after=0: restore, then stop.
+  config = ckpt_lib.read_config(workdir)
+  with pytest.warns(ckpt_lib.CorruptCheckpointWarning, match=f"checkpoint {bad} is damaged"):
+    state = loop.train(config, workdir, resume=True, stop_after=0, progress=False)
+  assert int(state.step) == 4
+  assert os.path.isdir(os.path.join(workdir, "damaged_checkpoints", "8", "state"))
+  assert sorted(d for d in os.listdir(os.path.join(workdir, "checkpoints")) if d.isdigit()) == [
+    "4"
+  ]
+
+
+def test_truncated_metadata_is_named_and_step_picks_a_checkpoint(base, tmp_path):
+  workdir = _copy_of_trained(base, tmp_path)
+  metadata = os.path.join(workdir, "checkpoints", "8", "state", "_METADATA")
+  with open(metadata, "r+b") as f:
+    f.truncate(50)
+  config = ckpt_lib.read_config(workdir)
+  with pytest.raises(ckpt_lib.CheckpointError, match=f"{metadata} does not read as JSON") as e:
+    loop.train(config, workdir, resume=True, step=8, stop_after=0, progress=False)
+  assert "does not match this config" not in str(e.value)
+  with warnings.catch_warnings():
+    warnings.simplefilter("error")  # an explicit, intact step: no fallback, no warning
+    state = loop.train(config, workdir, resume=True, step=4, stop_after=0, progress=False)
+  assert int(state.step) == 4
+  with pytest.raises(FileNotFoundError, match=r"no checkpoint 6 .*steps: 4, 8"):
+    loop.train(config, workdir, resume=True, step=6, stop_after=0, progress=False)
+
+
+def test_full_disk_mid_run_ends_with_the_checkpoint_write_named(base, tmp_path):
+  """Saves fail with ENOSPC and curves.png with EROFS: the save's error is the last line."""
+  workdir = str(tmp_path / "full")
+  done = train_worker.run_train(
+    base, workdir, "--fail_writes", "--config.train.checkpoint_every=1", check=False
+  )
+  assert done.returncode == 1
+  lines = [x for x in done.stderr.strip().split("\n") if not re.match(r"\s*\d+%\|", x)]
+  assert len(lines) <= 3, done.stderr  # (the progress bar's lines left out)
+  want = f"error: writing checkpoint {workdir}/checkpoints/1 failed: [Errno 28] No space left"
+  assert lines[-2].startswith(want), done.stderr
+  assert "curves.png" not in done.stderr and "Traceback" not in done.stderr
+  assert "Event loop is closed" not in done.stdout + done.stderr
+
+
+def test_step_without_resume_and_a_bad_config_fail_before_any_work(tmp_path, base):
+  workdir = str(tmp_path / "new")
+  done = train_worker.run_train(base, workdir, "--step", "4", check=False)
+  assert done.returncode == 1 and "--step picks the checkpoint a --resume" in done.stderr
+  done = train_worker.run_train(base, workdir, "--config.model.attention=flash", check=False)
+  assert done.returncode == 1
+  assert done.stderr.strip().split("\n")[0] == (
+    "error: bad config: model.attention='flash': expected one of softmax|chunked|linear"
+  )
+  assert not os.path.exists(workdir)

@@ -1,4 +1,4 @@
-"""Smoke tests of the command lines: train.py's workdir guard, evaluate.py --results."""
+"""Smoke tests of the command lines: train.py's workdir guard and config check, evaluate.py."""
 
 import json
 import os
@@ -27,10 +27,41 @@ def test_train_refuses_a_workdir_with_checkpoints(tmp_path):
   done = _python(os.path.join(train_worker.REPO_ROOT, "train.py"), "--workdir", str(workdir),
                  cwd=tmp_path)  # fmt: skip
   assert done.returncode != 0
-  assert "already holds checkpoints: pass --resume" in done.stderr
+  assert "already holds checkpoints: pass --resume" in done.stderr.strip().splitlines()[-2]
   # It stopped before doing anything: no dataset generated, nothing written to the workdir.
   assert not os.path.exists(tmp_path / "data")
   assert sorted(os.listdir(workdir)) == ["checkpoints"]
+
+
+def test_a_bad_enum_fails_before_data_and_workdir_in_two_quiet_lines(tmp_path):
+  workdir = tmp_path / "run"
+  done = _python(os.path.join(train_worker.REPO_ROOT, "train.py"), "--workdir", str(workdir),
+                 "--config.model.attention=flash", cwd=tmp_path, timeout=120)  # fmt: skip
+  assert done.returncode == 1
+  assert done.stderr.strip().splitlines() == [
+    "error: bad config: model.attention='flash': expected one of softmax|chunked|linear",
+    "(the full traceback: --traceback or SPHERE_JAX_TRACEBACK=1)",
+  ]
+  assert done.stdout == ""
+  assert not os.path.exists(workdir) and not os.path.exists(tmp_path / "data")
+
+
+def test_evaluate_checks_the_workdir_config_before_loading(tmp_path):
+  from sphere_jax.config import default_config
+
+  workdir = tmp_path / "run"
+  os.makedirs(workdir)
+  saved = default_config().to_dict()
+  saved["model"]["grid"] = "cube"
+  with open(workdir / "config.json", "w") as f:
+    json.dump(saved, f)
+  done = _python(os.path.join(train_worker.REPO_ROOT, "evaluate.py"), "--workdir", str(workdir),
+                 cwd=tmp_path, timeout=120)  # fmt: skip
+  assert done.returncode == 1
+  assert done.stderr.strip().splitlines()[0] == (
+    "error: bad config: model.grid='cube': expected one of healpix|equirectangular|super_fibonacci"
+  )
+  assert sorted(os.listdir(workdir)) == ["config.json"]
 
 
 def _rotation_x(degrees: float) -> np.ndarray:

@@ -123,6 +123,21 @@ def test_vec2pix_equals_healpy_float64_every_nside(nest):
       assert bad.size == 0, f"nside={nside}: {bad.size} mismatches, e.g. {xyz[bad[:3]]}"
 
 
+def test_vec2pix_float64_divisions_stay_divisions():
+  # A division rewritten as a multiply by the reciprocal rounds differently: jaxlib 0.11.2
+  # turned the polar caps' `(1 + za) / 3` into `* (1/3)`, moving boundary directions at
+  # nside 1024 one ring, where the healpy comparison above sees it. This checks the compiled
+  # program of any XLA version: no jnp division in it became an HLO `multiply`.
+  with jax.enable_x64(True):
+    xyz = jnp.zeros((8, 3), jnp.float64)
+    for nest in (False, True):
+      hlo = healpix._vec2pix.lower(xyz, jnp.int32(10), nest).compile().as_text()
+      div_ops = [line for line in hlo.splitlines() if 'op_name="jit(_vec2pix)/div"' in line]
+      assert any(" divide(" in line for line in div_ops), "no divide in vec2pix: test outdated"
+      rewritten = [line.strip() for line in div_ops if " multiply(" in line]
+      assert not rewritten, rewritten
+
+
 def test_vec2pix_float32_disagreement_with_healpy():
   rng = np.random.default_rng(1)
   xyz = rng.normal(size=(100_000, 3)).astype(np.float32)
@@ -167,7 +182,7 @@ def test_anchors_are_unit_pixel_centres():
     np.testing.assert_allclose(np.linalg.norm(a.astype(np.float64), axis=-1), 1.0, atol=1e-6)
     expected = np.stack(healpy.pix2vec(8, np.arange(768), nest=nest), axis=-1)
     np.testing.assert_allclose(a, expected, atol=1e-6)
-  # RING layout facts (predecessors.md 1.6): first pixel at z = 1 - 1/(3 nside^2), phi = pi/4.
+  # RING layout (docs/conventions.md#healpix): first pixel at z = 1 - 1/(3 nside^2), phi = pi/4.
   a = np.asarray(healpix.anchors(8))
   np.testing.assert_allclose(a[0, 2], 1 - 1 / 192, atol=1e-7)
   np.testing.assert_allclose(np.arctan2(a[0, 1], a[0, 0]), np.pi / 4, atol=1e-6)

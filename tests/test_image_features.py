@@ -137,3 +137,111 @@ def test_build_resnet18():
   out = jax.eval_shape(lambda m, x: m(x), backbone, jnp.zeros((2, CROP, CROP, 3), jnp.uint8))
   assert out.shape == (2, 14, 14, 512)
   assert len(nnx.to_flat_state(nnx.state(backbone, imf.TRAINABLE))) > 0
+
+
+# ---- Pretrained DINOv2 is never silently random, and its weights travel in the workdir ----
+
+
+def test_training_a_paper_config_without_weights_fails_before_any_data_work(monkeypatch, tmp_path):
+  from configs import real275
+  from sphere_jax.data import datasets
+  from sphere_jax.train import loop
+
+  calls = []
+  for name in ("prepare", "train_dataset", "train_sources"):
+    monkeypatch.setattr(datasets, name, lambda *a, name=name, **k: calls.append(name))
+  cfg = real275.get_config()
+  assert cfg.model.image_features == "dinov2" and not cfg.model.dinov2.checkpoint
+  with pytest.raises(imf.PretrainedWeightsError) as err:
+    loop.train(cfg, str(tmp_path / "run"))
+  message = str(err.value)
+  for needed in (
+    "--config.model.dinov2.checkpoint",
+    "dinov2_vits14_pretrain.pth",
+    "facebook/dinov2-small",
+    "model.safetensors",
+    "--config.model.dinov2.allow_random=True",
+  ):
+    assert needed in message
+  assert calls == [] and not (tmp_path / "run").exists()  # not even config.json
+  cfg.model.dinov2.checkpoint = str(tmp_path / "missing.pth")
+  with pytest.raises(FileNotFoundError, match="missing.pth"):
+    imf.require_pretrained(cfg)
+  cfg.model.dinov2.checkpoint = ""
+  cfg.model.dinov2.allow_random = True
+  imf.require_pretrained(cfg)  # the explicit switch
+  cfg.model.image_features = "resnet18"
+  cfg.model.dinov2.allow_random = False
+  imf.require_pretrained(cfg)  # nothing pretrained is needed
+
+
+def test_train_py_refuses_before_preparing_data(tmp_path):
+  """The CLI checks before `datasets.prepare`, which would fail on the empty data root."""
+  import subprocess
+  import sys
+
+  repo = pathlib.Path(__file__).parent.parent
+  (tmp_path / "no_data").mkdir()  # exists (the config check passes), holds no dataset
+  run = subprocess.run(
+    [
+      sys.executable,
+      "train.py",
+      "--config=configs/real275.py",
+      f"--config.data.root={tmp_path / 'no_data'}",
+      f"--workdir={tmp_path / 'run'}",
+    ],
+    cwd=repo,
+    capture_output=True,
+    text=True,
+    timeout=300,
+  )
+  assert run.returncode != 0
+  assert "--config.model.dinov2.checkpoint" in run.stderr, run.stderr[-2000:]
+  assert not any((tmp_path / "no_data").iterdir()) and not (tmp_path / "run").exists()
+
+
+@pytest.mark.slow  # one training compile and one inference compile (~50 s on an idle 2-core CPU)
+def test_copied_workdir_evaluates_without_the_pth(tmp_path, tmp_path_factory):
+  """Train 2 steps with the tiny DINOv2 fixture, copy the workdir, delete the .pth, predict."""
+  import shutil
+
+  import train_worker
+
+  from sphere_jax import inference
+  from sphere_jax.data import datasets
+  from sphere_jax.data import sample as sample_lib
+  from sphere_jax.data.formats import nocs
+  from sphere_jax.models import dinov2
+  from sphere_jax.train import loop
+
+  pth = tmp_path / "weights" / "vit_tiny.pth"
+  pth.parent.mkdir()
+  shutil.copy(FIXTURES / "vit_tiny.pth", pth)
+  root = train_worker.synthetic_root(str(tmp_path_factory.getbasetemp()))  # shared, cached
+  cfg = train_worker.tiny_config(root, str(tmp_path / "run"), num_steps=2, checkpoint_every=2)
+  cfg.model.image_features = "dinov2"
+  cfg.model.dinov2.update(checkpoint=str(pth), depth=2, embed_dim=32, num_heads=2)
+  cfg.model.crop_size = 28  # a 2 x 2 token grid
+  loop.train(cfg, cfg.workdir, progress=False)
+  original = inference.Predictor.from_checkpoint(cfg.workdir)
+  want = nnx.eval_shape(lambda: dinov2.DinoV2(embed_dim=32, depth=2, num_heads=2, rngs=nnx.Rngs(0)))
+  dinov2.load_pretrained(want, pth)
+  want = list(nnx.to_flat_state(nnx.state(want, nnx.Param)))
+
+  copy = str(tmp_path / "elsewhere" / "run")
+  shutil.copytree(cfg.workdir, copy)
+  shutil.rmtree(pth.parent)
+  shutil.rmtree(cfg.workdir)
+  moved = inference.Predictor.from_checkpoint(copy)  # used to re-read the deleted .pth
+  frozen = dict(nnx.to_flat_state(moved._weights[1]))
+  assert len(frozen) == len(want)
+  for path, value in want:  # the pretrained weights, not a random init of the same shape
+    key = next(k for k in frozen if k[-len(path) :] == path)
+    np.testing.assert_array_equal(np.asarray(frozen[key][...]), np.asarray(value[...]))
+  # Every weight of the copy equals the original run's, so its outputs are the same.
+  same = jax.tree.map(lambda a, b: bool(np.array_equal(a, b)), original._weights, moved._weights)
+  assert all(jax.tree.leaves(same))
+  image = datasets.test_source(moved.config)[0]
+  j = int(np.flatnonzero(image.valid)[0])
+  s = sample_lib.sample_for_test(nocs.detection_record(image, j), 128, 28, 0, 0)
+  assert np.isfinite(moved.predict_samples([s]).rotation).all()

@@ -148,6 +148,64 @@ def test_predict_rejects_bad_images(base, monkeypatch):
     predictor.predict(np.zeros((8, 9, 3), np.uint8), depth, (1, 1, 4, 4), masks, [0])
 
 
+def _fake_predictor(base, monkeypatch):
+  config = train_worker.tiny_config(train_worker.synthetic_root(base))
+  config.eval.batch_size = 2
+  anchors = model_grid(config.model).anchors
+  monkeypatch.setattr(inference.state_lib, "merge_model", lambda *a: _FakeModel(anchors, np.eye(3)))
+  return inference.Predictor(config, None, {}, {}, {})
+
+
+def test_predict_millimetre_and_non_finite_depth(base, monkeypatch):
+  predictor = _fake_predictor(base, monkeypatch)
+  h, w = 40, 50
+  rgb = np.zeros((h, w, 3), np.uint8)
+  masks = np.zeros((2, h, w), bool)
+  masks[0, 5:25, 5:30], masks[1, 20:38, 25:48] = True, True
+  ys, xs = np.mgrid[:h, :w]
+  depth = (0.5 + 0.004 * ys + 0.002 * xs).astype(np.float32)  # a slanted plane, metres
+  args = dict(intrinsics=(60.0, 61.0, 25.0, 20.0), masks=masks, class_ids=[1, 4])
+  metres = predictor.predict(rgb, depth, **args)
+  # Raw uint16 millimetres: refused, or scaled by depth_scale to the same poses.
+  millimetres = np.round(depth * 1000).astype(np.uint16)
+  with pytest.raises(ValueError, match="depth looks like millimetres.*depth_scale=0.001"):
+    predictor.predict(rgb, millimetres, **args)
+  scaled = predictor.predict(rgb, millimetres, depth_scale=0.001, **args)
+  for a, b in zip(metres, scaled):
+    np.testing.assert_allclose(a.translation, b.translation, rtol=1e-5)
+  # inf / NaN / negative pixels under a mask are dropped like zeros.
+  broken, zeroed = depth.copy(), depth.copy()
+  bad = (ys % 3 == 0) & (xs % 4 == 1)
+  broken[bad & (xs < 20)], broken[bad & (xs >= 20) & (xs < 35)] = np.inf, np.nan
+  broken[bad & (xs >= 35)] = -1.0
+  zeroed[bad] = 0.0
+  for a, b in zip(predictor.predict(rgb, broken, **args), predictor.predict(rgb, zeroed, **args)):
+    assert np.all(np.isfinite(a.translation)) and np.all(np.isfinite(a.size))
+    np.testing.assert_array_equal(a.translation, b.translation)
+    np.testing.assert_array_equal(a.size, b.size)
+    np.testing.assert_array_equal(a.rotation, b.rotation)
+
+
+def test_predict_names_the_bad_argument(base):
+  config = train_worker.tiny_config(train_worker.synthetic_root(base))
+  predictor = inference.Predictor(config, None, {}, {}, {})
+  rgb, depth = np.zeros((8, 8, 3), np.uint8), np.ones((8, 8), np.float32)
+  masks = np.ones((2, 8, 8), bool)
+  for k in ((0, 0, 4, 4), (np.nan, 1, 4, 4), (-5, 5, 4, 4), (1, 1, np.inf, 4), np.eye(3)):
+    with pytest.raises(ValueError, match=r"intrinsics must be \(fx, fy, cx, cy\)"):
+      predictor.predict(rgb, depth, k, masks, [0, 1])
+  with pytest.raises(ValueError, match=r"class_ids has shape \(1,\) but masks has 2 instances"):
+    predictor.predict(rgb, depth, (1, 1, 4, 4), masks, [0])
+  with pytest.raises(ValueError, match=r"class_ids must be integers in 0\.\.5"):
+    predictor.predict(rgb, depth, (1, 1, 4, 4), masks, [0, 6])
+  with pytest.raises(ValueError, match=r"masks must be \(num_instances, H, W\).*mask\[None\]"):
+    predictor.predict(rgb, depth, (1, 1, 4, 4), masks[0], [0])
+  with pytest.raises(ValueError, match="symmetric has shape"):
+    predictor.predict(rgb, depth, (1, 1, 4, 4), masks, [0, 1], symmetric=[True])
+  with pytest.raises(ValueError, match="depth_scale must be a positive number"):
+    predictor.predict(rgb, depth, (1, 1, 4, 4), masks, [0, 1], depth_scale=0.0)
+
+
 def test_evaluate_workdir_writes_results_report_and_overlays(base, tmp_path):
   """`evaluate.py --workdir`: one result pickle per test image, scored, reported, drawn."""
   import pickle

@@ -386,6 +386,31 @@ def test_gt_instance_without_mask_keeps_its_slot(broken):
   }
 
 
+@pytest.mark.parametrize(
+  "damage, masks, message",
+  [
+    ("transpose_gt_RTs", "gt", r"gt_RTs of instance 0 has bottom row"),
+    ("zero_based_pred_class_ids", "mrcnn", r"pred_class_ids of instance \d is 0, outside 1\.\.6"),
+    ("nan_gt_scales", "gt", r"non-finite gt_scales of instance 1"),
+  ],
+)
+def test_segmentation_results_with_bad_fields_name_file_and_field(broken, damage, masks, message):
+  path = os.path.join(broken, "segmentation_results/REAL275/results_test_scene_1_0000.pkl")
+  with open(path, "rb") as f:
+    data = pickle.load(f)
+  if damage == "transpose_gt_RTs":
+    data["gt_RTs"] = np.swapaxes(data["gt_RTs"], 1, 2)
+  elif damage == "zero_based_pred_class_ids":
+    data["pred_class_ids"] = np.asarray(data["pred_class_ids"]) - 1
+  else:
+    data["gt_scales"] = np.array(data["gt_scales"], np.float32)
+    data["gt_scales"][1, 2] = np.nan
+  with open(path, "wb") as f:
+    pickle.dump(data, f)
+  with pytest.raises(ValueError, match=rf"results_test_scene_1_0000\.pkl: {message}"):
+    nocs.NocsTestSource(broken, "REAL275", masks=masks)[0]
+
+
 def test_missing_or_corrupt_image_is_named(broken):
   prefix = os.path.join(broken, "camera/train/00000/0001")
   with open(prefix + "_color.png", "wb") as f:

@@ -201,3 +201,69 @@ def test_failures_name_the_file():
   bad = [r._replace(mask=r.mask[:5]) for r in REAL]
   with pytest.raises(pipeline.DataError, match=r"mem/1/01\d\d.*mask"):
     next(iter(train_ds((bad,), weights=None)))
+
+
+def _one_and_nine():
+  """Image 'img/a' with 1 instance, image 'img/b' with 9 (distinct depths tell them apart)."""
+  one = [make_record(0)._replace(source="img/a")]
+  nine = [make_record(1 + i)._replace(source="img/b") for i in range(9)]
+  return nine[:4] + one + nine[4:]  # interleaved: the draw must group by image, not position
+
+
+def _drawn(source, n_batches=50, **kw):
+  """Which instance (by its record's translation z) each of the first samples is."""
+  batches = take(iter(train_ds((source,), weights=None, **kw)), n_batches)
+  z = np.concatenate([b.translation[:, 2] for b in batches])
+  return np.rint((z - 0.5) / 0.01).astype(int)  # = i of make_record(i)
+
+
+def _assert_image_draw(drawn):
+  # A random image, then a random instance of it (VI-Net / AG-Pose): each epoch visits both
+  # images once, so the lone instance is exactly half the draws (uniform over instances: 10 %).
+  assert len(drawn) == 200 and np.sum(drawn == 0) == 100
+  counts = np.bincount(drawn[drawn != 0], minlength=10)[1:]
+  assert counts.sum() == 100 and counts.min() >= 2 and counts.max() <= 25  # uniform in image
+
+
+def test_training_draw_is_a_random_image_then_a_random_instance():
+  source = _one_and_nine()
+  _assert_image_draw(_drawn(source))
+  # The old rule, a switch: every instance once per epoch.
+  assert abs(np.mean(_drawn(source, draw="instance") == 0) - 0.1) < 0.01
+  np.testing.assert_array_equal(pipeline.image_groups(source), [0, 0, 0, 0, 1, 0, 0, 0, 0, 0])
+  from sphere_jax.config import CHOICES, default_config
+
+  assert default_config().data.draw == "image"
+  assert set(CHOICES["data.draw"]) == set(pipeline.DRAW_MODES)  # validated before any work
+
+
+def test_training_draw_from_record_shards(tmp_path):
+  # configs/synthetic.py trains from record shards: they keep each record's image.
+  from sphere_jax.data import records
+
+  source = _one_and_nine()
+  records.write_records(source, str(tmp_path / "rec"), shard_size=4)
+  shards = records.RecordSource(str(tmp_path / "rec"))
+  np.testing.assert_array_equal(shards.image_ids, pipeline.image_groups(source))
+  _assert_image_draw(_drawn(shards))
+  # Shards that cannot say (written before image ids were stored): a clear error, not a
+  # silent uniform draw.
+  shards.info = {k: v for k, v in shards.info.items() if k != "image_ids"}
+  with pytest.raises(pipeline.DataError, match="data.draw=instance"):
+    train_ds((shards,), weights=None)
+  assert len(take(iter(train_ds((shards,), weights=None, draw="instance")), 1)) == 1
+
+
+def test_training_draw_from_the_nocs_reader(tmp_path):
+  # The PNG path: NocsTrainSource's camera train images hold 2 instances (a bottle and a
+  # camera) and 1 (a can): the can is half the draws, not a third.
+  from test_nocs_format import build_nocs_fixture
+
+  from sphere_jax.data.formats import nocs
+
+  build_nocs_fixture(str(tmp_path))
+  source = nocs.NocsTrainSource(str(tmp_path), "camera")
+  np.testing.assert_array_equal(pipeline.image_groups(source), [0, 0, 1])
+  batches = take(iter(train_ds((source,), weights=None)), 20)
+  categories = np.concatenate([b.category for b in batches])
+  assert np.sum(categories == 3) == 40 and set(categories.tolist()) == {0, 2, 3}

@@ -356,3 +356,79 @@ def test_ransac_degenerate_and_no_inlier_cases_are_finite():
       assert np.all(np.isfinite(leaf))
   with pytest.raises(ValueError, match="sample_size"):
     procrustes.ransac_umeyama(key, const, const, sample_size=2)
+
+
+def _pairs_with_outliers(n=50, seed=14):
+  """n pairs: dst = s R src + t with 0.5 deg noise, 6 outliers; (src, dst, R) float32 / f64."""
+  rng = np.random.default_rng(seed)
+  src = rng.normal(size=(n, 3))
+  r = Rotation.random(random_state=rng).as_matrix()
+  dst = 1.3 * src @ r.T + np.array([0.1, -0.2, 0.3]) + 0.005 * rng.normal(size=(n, 3))
+  dst[rng.permutation(n)[:6]] = rng.normal(size=(6, 3))
+  return src.astype(np.float32), dst.astype(np.float32), r
+
+
+_ransac_small = jax.jit(functools.partial(procrustes.ransac_umeyama, num_hypotheses=32))
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_ransac_ignores_non_finite_pairs(bad):
+  src, dst, r = _pairs_with_outliers()
+  j = 17
+  key = jax.random.key(5)
+  finite = _ransac_small(key, np.delete(src, j, 0), np.delete(dst, j, 0))
+  assert angle_np(finite.rotation, r) < 1.0  # the 49 finite pairs determine R
+  for array in ("src", "dst"):
+    s, d = src.copy(), dst.copy()
+    (s if array == "src" else d)[j, 1] = bad
+    res = _ransac_small(key, s, d)
+    for leaf in res[:3]:
+      assert np.all(np.isfinite(leaf)), array
+    # Samples are drawn among the finite pairs: the same hypotheses as without pair j.
+    np.testing.assert_allclose(res.rotation, finite.rotation, atol=1e-5)
+    np.testing.assert_allclose(res.scale, finite.scale, rtol=1e-5)
+    np.testing.assert_allclose(res.translation, finite.translation, atol=1e-5)
+    assert not res.inliers[j]
+    np.testing.assert_array_equal(np.delete(res.inliers, j), finite.inliers)
+
+
+def test_ransac_gradient_is_finite_and_zero_on_non_finite_pairs():
+  src, dst, _ = _pairs_with_outliers()
+  g = np.random.default_rng(15).normal(size=(3, 3)).astype(np.float32)
+  key = jax.random.key(6)
+
+  def loss(s, d):
+    return jnp.sum(g * procrustes.ransac_umeyama(key, s, d, num_hypotheses=32).rotation)
+
+  src[3, 0] = np.nan
+  grad = jax.jit(jax.grad(loss))(src, dst)
+  expected = jax.jit(jax.grad(loss))(np.delete(src, 3, 0), np.delete(dst, 3, 0))
+  assert np.all(np.isfinite(grad))
+  np.testing.assert_array_equal(grad[3], 0.0)
+  np.testing.assert_allclose(np.delete(grad, 3, 0), expected, atol=1e-5)
+
+
+def test_ransac_on_no_finite_pair_is_the_identity():
+  src = np.full((50, 3), np.nan, np.float32)  # the shape of the tests above: no new compile
+  res = _ransac_small(jax.random.key(0), src, np.ones((50, 3), np.float32))
+  np.testing.assert_array_equal(res.rotation, np.eye(3))
+  assert res.scale == 1.0 and not np.any(res.translation) and not np.any(res.inliers)
+
+
+@settings(max_examples=20, deadline=None)
+@given(
+  j=st.integers(0, 49),
+  seed=st.integers(0, 2**31 - 1),
+  bad=st.sampled_from([np.nan, np.inf, -np.inf]),
+  where=st.tuples(st.integers(0, 1), st.integers(0, 2)),
+)
+def test_ransac_with_one_non_finite_pair_is_ransac_without_it(j, seed, bad, where):
+  """For any pair, key and bad value: the result is that of the other 49 pairs (same draws)."""
+  src, dst, _ = _pairs_with_outliers()
+  key = jax.random.key(seed)
+  expected = _ransac_small(key, np.delete(src, j, 0), np.delete(dst, j, 0))
+  (src, dst)[where[0]][j, where[1]] = bad
+  res = _ransac_small(key, src, dst)
+  np.testing.assert_allclose(res.rotation, expected.rotation, atol=1e-5)
+  np.testing.assert_array_equal(np.delete(res.inliers, j), expected.inliers)
+  assert not res.inliers[j]

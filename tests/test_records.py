@@ -91,3 +91,85 @@ def test_bad_bytes_and_missing_root_raise_clear_errors(tmp_path):
     records.decode_instance(b"not a record", "record 7 of X")
   with pytest.raises(FileNotFoundError, match="records_info.json"):
     records.RecordSource(str(tmp_path))
+
+
+def _config_file(path, root) -> str:
+  """A --config file for the fixture's synthetic set (6 train images, no test images, seed 3)."""
+  with open(path, "w") as f:
+    f.write(
+      "from sphere_jax.config import default_config\n\n\n"
+      "def get_config():\n"
+      "  c = default_config()\n"
+      f"  c.data.root = {str(root)!r}\n"
+      "  c.data.synthetic.num_train, c.data.synthetic.num_test, c.data.synthetic.seed = 6, 0, 3\n"
+      "  return c\n"
+    )
+  return str(path)
+
+
+def test_readme_recipe_then_fingerprint_stops_stale_shards(dataset, tmp_path):
+  import os
+  import shutil
+  import subprocess
+  import sys
+
+  from sphere_jax.config import load_config_file
+  from sphere_jax.data import datasets
+
+  png, _, info = dataset
+  root = png.root
+  config_file = _config_file(tmp_path / "cfg.py", root)
+  out = str(tmp_path / "shards")
+  # The recipe as the README writes it: the shards go into DIR itself ...
+  done = subprocess.run(
+    [sys.executable, "-m", "sphere_jax.data.build_records", "--config", config_file, "--out", out],
+    capture_output=True, text=True, timeout=300,
+  )  # fmt: skip
+  assert done.returncode == 0, done.stderr
+  assert os.path.isfile(os.path.join(out, records.INFO_FILE))
+  # ... and --config.data.records=DIR uses them as they are.
+  config = load_config_file(config_file)
+  config.data.records = out
+  stamp = os.stat(os.path.join(out, records.INFO_FILE)).st_mtime_ns
+  datasets.prepare(config)
+  assert os.stat(os.path.join(out, records.INFO_FILE)).st_mtime_ns == stamp  # not rewritten
+  (source,), _ = datasets.train_sources(config)
+  assert source.root == os.path.abspath(out) and len(source) == info["num_records"]
+
+  # A fixed label file (its time and size change): the run stops, naming its folder.
+  label = os.path.join(root, "camera", "train", "00000", "0000_label.pkl")
+  st = os.stat(label)
+  os.utime(label, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+  folder = os.path.dirname(label)
+  with pytest.raises(ValueError, match=rf"{folder}: label/list files changed"):
+    datasets.prepare(config)
+  os.utime(label, ns=(st.st_atime_ns, st.st_mtime_ns))
+  datasets.prepare(config)
+
+  # Another root holding a copy (same files, same times): the root is named.
+  other = str(tmp_path / "other_root")
+  shutil.copytree(root, other, ignore=shutil.ignore_patterns("records"))
+  config.data.root = other
+  with pytest.raises(ValueError, match=rf"data.root: '{root}' -> '{other}'"):
+    datasets.prepare(config)
+
+
+def test_shards_without_a_fingerprint_are_refused(dataset, tmp_path):
+  from sphere_jax.config import load_config_file
+  from sphere_jax.data import datasets
+
+  png, rec, _ = dataset  # the fixture's shards were written with fingerprint=None
+  config = load_config_file(_config_file(tmp_path / "cfg.py", png.root))
+  config.data.records = rec.root
+  with pytest.raises(ValueError, match="written without a fingerprint"):
+    datasets.prepare(config)
+
+
+def test_records_module_imports_no_dataset_code():
+  import subprocess
+  import sys
+
+  code = "import sys, sphere_jax.data.records; print('sphere_jax.data.datasets' in sys.modules)"
+  done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+  assert done.stdout.strip() == "False", done.stderr
+  assert not hasattr(records, "record_sources") and not hasattr(records, "main")

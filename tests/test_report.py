@@ -65,7 +65,12 @@ def _is_png(path):
 def test_write_report_files(metrics, tmp_path, capsys):
   errs = report.NocsErrors(np.array([4.0, 6.0]), np.array([3.0, 5.0]))
   files = report.write_report(
-    metrics, str(tmp_path), name="run1", baselines=report.PUBLISHED["real275"], nocs_error=errs
+    metrics,
+    str(tmp_path),
+    name="run1",
+    masks="mrcnn",
+    baselines=report.PUBLISHED["real275"],
+    nocs_error=errs,
   )
   assert _is_png(files.curves)
   with open(files.metrics_json) as f:
@@ -75,6 +80,33 @@ def test_write_report_files(metrics, tmp_path, capsys):
   assert "| run1 |" in open(files.table).read() and "| mug |" in open(files.category_table).read()
   assert "| run1 | 5.00 | 4.00 |" in open(files.nocs_errors).read()
   assert "| run1 |" in capsys.readouterr().out
+
+
+def test_gt_mask_run_is_labelled_in_every_table(metrics, tmp_path, capsys):
+  errs = report.NocsErrors(np.array([4.0]), np.array([3.0]))
+  files = report.write_report(
+    metrics,
+    str(tmp_path),
+    name="sphere-jax (real275)",
+    masks="gt",
+    baselines=report.PUBLISHED["real275"],
+    nocs_error=errs,
+  )
+  rows = [line for line in open(files.table).read().splitlines() if "sphere-jax" in line]
+  assert rows and all("sphere-jax (real275) (GT masks) |" in r for r in rows)
+  assert "| sphere-jax (real275) (GT masks) |" in open(files.nocs_errors).read()
+  out = capsys.readouterr().out
+  assert "SpherePose (paper)" in out and "| sphere-jax (real275) |" not in out
+  assert report.masked_name("x (GT masks)", "gt") == "x (GT masks)"  # said once
+  assert report.masked_name("x", "mrcnn") == "x"
+
+
+def test_published_rows_need_the_masks_stated(metrics, tmp_path):
+  with pytest.raises(ValueError, match="masks='gt' or 'mrcnn'"):
+    report.write_report(metrics, str(tmp_path), baselines=report.PUBLISHED["real275"])
+  with pytest.raises(ValueError, match="'maskrcnn'"):
+    report.write_report(metrics, str(tmp_path), masks="maskrcnn")
+  report.write_report(metrics, str(tmp_path), verbose=False)  # no published rows: no label
 
 
 def test_nocs_errors_hand_computed():

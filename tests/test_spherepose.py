@@ -186,3 +186,21 @@ def test_smoke_training_halves_anchor_error(grid, pos_embed_init):
     params, opt_state = step(params, opt_state)
   after = float(jax.jit(anchor_error)(params)[0])
   assert after <= 0.5 * before, (before, after)
+
+
+def test_hp_ppf_point_features_are_wired_in_and_rotation_invariant():
+  """The HP-PPF ablation: 4 features per kNN ring enter the fusion; point features stay
+  SO(3)-invariant (RGB, radius and PPFs all are)."""
+  cfg = default_config().model
+  cfg.update(image_features="none", point_backbone="hp_ppf", nside=2, width=16, num_layers=1)
+  cfg.ppf.update(num_points=32, normal_neighbors=6, rings=(4, 8, 16, 32))
+  net = SpherePose(cfg, rngs=nnx.Rngs(0))
+  assert net.fuse.kernel.shape == (3 + 1 + 4 * 4, 16)
+  points, rgb, pixel, image, _ = _inputs(np.random.default_rng(1), 2, 64, 28)
+  rot = np.asarray(rotations.random_rotation(jax.random.PRNGKey(3)))
+  feats = jax.jit(lambda p: net.point_features(p, rgb, pixel, image))
+  a, b = feats(points), feats(points @ rot.T)
+  np.testing.assert_allclose(a, b, atol=2e-4)
+  cfg.ppf.rings = (4, 8, 16, 64)  # more neighbours than sampled points: a clear error
+  with pytest.raises(ValueError, match="model.ppf.rings ends at 64"):
+    SpherePose(cfg, rngs=nnx.Rngs(0)).point_features(points, rgb, pixel, image)

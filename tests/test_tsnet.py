@@ -10,6 +10,7 @@ import optax
 import pytest
 from flax import nnx
 
+from sphere_jax.models.pointnet2 import SetAbstractionMSG
 from sphere_jax.models.tsnet import TSNet
 
 B, N, NUM_CLASSES = 4, 256, 6
@@ -152,3 +153,52 @@ def test_bad_inputs_raise():
     MODEL(POINTS, RGB, jnp.zeros((B,), jnp.float32))
   with pytest.raises(ValueError, match="rgb"):
     MODEL(POINTS, RGB[..., :2], CATEGORY)
+
+
+def _origin_cloud():
+  """(1, 64, 3): point 0 at (0.1, 0, 0), point 1 at the origin (the farthest from point 0 of all
+  but a few), the rest on a 2 cm shell around (0.1, 0, 0)."""
+  rng = np.random.default_rng(3)
+  d = rng.normal(size=(64, 3))
+  pts = np.array([0.1, 0.0, 0.0]) + 0.02 * d / np.linalg.norm(d, axis=-1, keepdims=True)
+  pts[0], pts[1] = (0.1, 0.0, 0.0), (0.0, 0.0, 0.0)
+  return jnp.asarray(pts[None], jnp.float32)
+
+
+def _origin_is_centre(fps_skip_sq_norm):
+  """Whether an SA level with this skip rule draws the origin point of `_origin_cloud` by FPS."""
+  sa = SetAbstractionMSG(
+    0,
+    npoint=8,
+    radii=(0.05,),
+    nsamples=(4,),
+    mlp=(4,),
+    use_xyz=True,
+    fps_skip_sq_norm=fps_skip_sq_norm,
+    rngs=nnx.Rngs(0),
+  )
+  pts = _origin_cloud()
+  centres, _ = sa(pts, jnp.zeros((*pts.shape[:2], 0)))
+  return bool(np.any(np.all(np.asarray(centres[0]) == 0.0, axis=-1)))
+
+
+def test_fps_near_origin_rule_per_network():
+  # VI-Net's kernel (this network's) has `if (mag <= 1e-3) continue;` commented out: the point
+  # at the centroid can be a centre. ColorPointNet++ (the rotation branch) keeps AG-Pose's /
+  # DPDN's skip: the origin never is. Both as the config's defaults build them.
+  from sphere_jax.config import model_config
+  from sphere_jax.models.spherepose import PoseModel
+
+  cfg = model_config()
+  cfg.image_features = "none"
+  model = nnx.eval_shape(lambda: PoseModel(cfg, rngs=nnx.Rngs(0, dropout=1)))
+  ts_rule = {sa.fps_skip_sq_norm for sa in model.ts.backbone.sa}
+  rot_rule = {sa.fps_skip_sq_norm for sa in model.rotation.point_backbone.sa}
+  assert ts_rule == {None} and rot_rule == {1e-3}
+  assert _origin_is_centre(None) and not _origin_is_centre(1e-3)
+  # The switch turns the t/s net's skip on.
+  cfg.tsnet.fps_skip_origin = True
+  cfg.pointnet2.fps_skip_origin = False
+  model = nnx.eval_shape(lambda: PoseModel(cfg, rngs=nnx.Rngs(0, dropout=1)))
+  assert {sa.fps_skip_sq_norm for sa in model.ts.backbone.sa} == {1e-3}
+  assert {sa.fps_skip_sq_norm for sa in model.rotation.point_backbone.sa} == {None}

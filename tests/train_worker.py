@@ -9,7 +9,9 @@ As a module (imported by tests/test_train_*.py, test_checkpoint_resume.py, test_
 As a script (the subprocess tests):
   python tests/train_worker.py train --config FILE --workdir DIR [--resume] [--slow_after K]
       train.py's own main(); --slow_after K sleeps before every step after the K-th (a
-      deterministic window in which the test can SIGKILL the run).
+      deterministic window in which the test can SIGKILL the run); --fail_writes makes every
+      checkpoint save raise OSError(ENOSPC) and curves.png raise OSError(EROFS) (a full or
+      read-only disk mid-run).
   python tests/train_worker.py distributed CONFIG_FILE WORKDIR PORT PROCESS_ID OUT_NPZ STEPS
       one process of a 2-process run on 127.0.0.1 (gloo collectives, SPHERE_JAX_* variables):
       `loop.train` for STEPS steps, then this process's copy of the parameters into OUT_NPZ.
@@ -164,21 +166,29 @@ def subprocess_env(cache_dir: str, num_devices: int = 4, **extra: str) -> dict[s
   return env
 
 
-def run_train(base: str, workdir: str, *flags: str, timeout: float = 400) -> None:
-  """Runs the `train` mode to completion (config and compile cache under `base`)."""
+def run_train(
+  base: str, workdir: str, *flags: str, timeout: float = 400, config: bool = True, check=True
+) -> subprocess.CompletedProcess:
+  """Runs the `train` mode (config and compile cache under `base`); returns the process.
+
+  config=False leaves --config out (a resume then reads the workdir's config.json);
+  check=False returns a failed process instead of raising.
+  """
   config_file = os.path.join(base, "tiny_config.py")
   if not os.path.exists(config_file):
     write_config_file(config_file, synthetic_root(base))
+  config_flags = ["--config", config_file] if config else []
   done = subprocess.run(
-    [sys.executable, __file__, "train", "--config", config_file, "--workdir", workdir, *flags],
+    [sys.executable, __file__, "train", *config_flags, "--workdir", workdir, *flags],
     env=subprocess_env(os.path.join(base, "compile_cache")),
     capture_output=True,
     text=True,
     timeout=timeout,
     cwd=base,
   )
-  if done.returncode:
+  if check and done.returncode:
     raise RuntimeError(f"train_worker train {workdir} failed:\n{done.stdout}\n{done.stderr}")
+  return done
 
 
 @functools.cache
@@ -195,8 +205,11 @@ def _run_train(argv: list[str]) -> None:
   import train as train_cli  # the repository's train.py: defines --config/--workdir/--resume
 
   slow_after = flags.DEFINE_integer("slow_after", None, "Sleep before each step after the K-th.")
+  fail_writes = flags.DEFINE_bool("fail_writes", False, "Checkpoint and curve writes fail.")
 
   def main(args):
+    if fail_writes.value:
+      _break_writes()
     if slow_after.value is not None:
       from sphere_jax.train import loop
 
@@ -213,6 +226,25 @@ def _run_train(argv: list[str]) -> None:
     train_cli.main(args)
 
   app.run(main, argv=[os.path.join(REPO_ROOT, "train.py"), *argv])
+
+
+def _break_writes() -> None:
+  """Every checkpoint save fails as on a full disk, and curves.png as on a read-only one."""
+  import errno
+
+  import orbax.checkpoint as ocp
+
+  from sphere_jax.train import metrics_log
+
+  def full_disk(manager, step, *args, **kwargs):
+    path = os.path.join(str(manager.directory), str(step))
+    raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), path)
+
+  def read_only(log):
+    raise OSError(errno.EROFS, os.strerror(errno.EROFS), log.plot_path)
+
+  ocp.CheckpointManager.save = full_disk
+  metrics_log.MetricsLog.plot = read_only
 
 
 def _run_distributed(

@@ -1,4 +1,4 @@
-"""Ablation: Table ablation_feat_point, no point backbone.
+"""Ablation: the paper's point-backbone table, no point backbone.
 
 One switch on top of the REAL275 config.
 

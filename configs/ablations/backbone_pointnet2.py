@@ -1,4 +1,4 @@
-"""Ablation: Table ablation_feat_point, PointNet++ (use_xyz) instead of ColorPointNet++.
+"""Ablation: the paper's point-backbone table, PointNet++ (use_xyz) instead of ColorPointNet++.
 
 One switch on top of the REAL275 config.
 

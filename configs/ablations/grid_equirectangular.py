@@ -1,4 +1,4 @@
-"""Ablation: Table ablation_grid, Equirectangular 28 x 28 = 784 cells.
+"""Ablation: the paper's spherical-grid table, Equirectangular 28 x 28 = 784 cells.
 
 One switch on top of the REAL275 config.
 

@@ -1,4 +1,4 @@
-"""Ablation: Table ablation_grid, Super-Fibonacci spirals, M = 768.
+"""Ablation: the paper's spherical-grid table, Super-Fibonacci spirals, M = 768.
 
 One switch on top of the REAL275 config.
 

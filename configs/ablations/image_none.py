@@ -1,4 +1,4 @@
-"""Ablation: Table ablation_feat_detail, no image features.
+"""Ablation: the paper's point-feature table, no image features.
 
 One switch on top of the REAL275 config.
 

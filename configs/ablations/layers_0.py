@@ -1,4 +1,4 @@
-"""Ablation: Table ablation_encoder, L = 0.
+"""Ablation: the paper's encoder-depth table, L = 0.
 
 One switch on top of the REAL275 config.
 

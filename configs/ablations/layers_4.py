@@ -1,4 +1,4 @@
-"""Ablation: Table ablation_encoder, L = 4.
+"""Ablation: the paper's encoder-depth table, L = 4.
 
 One switch on top of the REAL275 config.
 

@@ -1,4 +1,4 @@
-"""Ablation: Table ablation_loss, hyperbolic L1.
+"""Ablation: the paper's loss table, hyperbolic L1.
 
 One switch on top of the REAL275 config.
 

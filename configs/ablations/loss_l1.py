@@ -1,4 +1,4 @@
-"""Ablation: Table ablation_loss, L1.
+"""Ablation: the paper's loss table, L1.
 
 One switch on top of the REAL275 config.
 

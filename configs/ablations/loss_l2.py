@@ -1,4 +1,4 @@
-"""Ablation: Table ablation_loss, L2.
+"""Ablation: the paper's loss table, L2.
 
 One switch on top of the REAL275 config.
 

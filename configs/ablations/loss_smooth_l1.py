@@ -1,4 +1,4 @@
-"""Ablation: Table ablation_loss, smooth L1.
+"""Ablation: the paper's loss table, smooth L1.
 
 One switch on top of the REAL275 config.
 

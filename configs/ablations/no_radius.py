@@ -1,4 +1,4 @@
-"""Ablation: Table ablation_feat_detail, without the radius point feature.
+"""Ablation: the paper's point-feature table, without the radius point feature.
 
 One switch on top of the REAL275 config.
 

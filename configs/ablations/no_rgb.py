@@ -1,4 +1,4 @@
-"""Ablation: Table ablation_feat_detail, without the RGB point feature.
+"""Ablation: the paper's point-feature table, without the RGB point feature.
 
 One switch on top of the REAL275 config.
 

@@ -1,19 +1,23 @@
 """Training augmentation of one `Sample` (NumPy; runs in data workers).
 
-What happens where (paper appendix, VI-Net `provider/dataset.py`, predecessors §2, §3.3):
+What happens where (the paper's appendix cites VI-Net and AG-Pose; JiehongLin/VI-Net
+`provider/dataset.py`, Leeiieeo/AG-Pose `provider/nocs_dataset.py`):
 
 - Here, per sample, in this order (VI-Net's): point jitter N(0, 1 mm) clipped to +-5 mm
   (`jitter_points`); a pose perturbation of +-20 deg per Euler axis in the object frame, the
-  points rotated with it about the object centre t (`perturb_rotation`); for the t/s network
-  only, a per-axis object-frame scale U(0.8, 1.2) of points and size label (`perturb_scale`);
-  the y-symmetric canonicalisation of the ground-truth rotation of bottle/bowl/can-like
-  categories (`canonicalize_symmetric`); colour jitter (`color_jitter`).
-- NOT here: the rotation branch's normalisation noise p <- (p - t - dt) / |s| * ds,
-  dt ~ U(+-0.02)^3 m, ds ~ U(0.8, 1.2) (`config.augment.translation` / `.scale`), is drawn inside
-  the jitted train step by the training code, with jax.random. The t/s network's re-centring on
-  the augmented centroid and its U(+-0.02) m shift of points and label also belong there.
+  points rotated with it about the object centre t (`perturb_rotation`); the y-symmetric
+  canonicalisation of the ground-truth rotation of bottle/bowl/can-like categories
+  (`canonicalize_symmetric`); colour jitter (`color_jitter`); then the predecessors' image
+  noise (`rgb_noise.rgb_add_noise`: HSV scaling, blurs, pixel noise).
+- NOT here, but in the jitted train step (`sphere_jax.train.step`), with jax.random: the
+  rotation branch's normalisation noise p <- (p - t - dt) / |s| * ds, dt ~ U(+-0.02)^3 m,
+  ds ~ U(0.8, 1.2) (`config.augment.translation` / `.scale`), and the t/s network's VI-Net
+  mode 'ts' augmentation (`step.ts_inputs`: per-object-axis scale U(0.8, 1.2)^3 of points and
+  size label, re-centring on the scaled centroid, a U(+-0.02)^3 m shift of points and
+  translation label; `config.augment.ts_scale` / `.ts_shift`). Both networks see one sample
+  here, and the per-axis scale distorts the shape, so it must reach the t/s network only.
 - The crop image is not rotated or scaled with the points (neither do the predecessors); only
-  the colour jitter touches it.
+  the colour jitter and the image noise touch it, and through it the point colours.
 
 Every function takes an explicit `np.random.Generator`; none mutates its input.
 """
@@ -23,6 +27,7 @@ from typing import Any, NamedTuple
 import cv2
 import numpy as np
 
+from sphere_jax.data import rgb_noise
 from sphere_jax.data.types import Sample
 
 # torchvision `rgb_to_grayscale` weights (ITU-R 601-2 luma).
@@ -67,22 +72,6 @@ def perturb_rotation(sample: Sample, rng: np.random.Generator, max_deg: float = 
   return sample._replace(points=points.astype(np.float32), rotation=new_rot.astype(np.float32))
 
 
-def perturb_scale(
-  sample: Sample, rng: np.random.Generator, low: float = 0.8, high: float = 1.2
-) -> Sample:
-  """Scales points and size label per object axis by U(low, high) (VI-Net `random_scale`).
-
-  For the translation/size network: p' = t + R diag(k) R^T (p - t), size' = size * k.
-  """
-  k = rng.uniform(low, high, size=3)
-  rot = sample.rotation.astype(np.float64)
-  t = sample.translation.astype(np.float64)
-  points = ((sample.points - t) @ rot * k) @ rot.T + t
-  return sample._replace(
-    points=points.astype(np.float32), size=(sample.size * k).astype(np.float32)
-  )
-
-
 def jitter_points(
   sample: Sample, rng: np.random.Generator, sigma: float = 0.001, clip: float = 0.005
 ) -> Sample:
@@ -115,8 +104,8 @@ def canonical_symmetric_rotation(rotation: np.ndarray) -> np.ndarray:
 def canonicalize_symmetric(sample: Sample) -> Sample:
   """Replaces R by its canonical y-symmetric equivalent for symmetric categories.
 
-  The target O_gt = R^T A is only unique under this choice (DESIGN §2 "target"). Points are
-  unchanged: a rotation about the symmetry axis maps the object onto itself.
+  The target O_gt = R^T A is only unique under this choice (docs/decisions.md#the-model).
+  Points are unchanged: a rotation about the symmetry axis maps the object onto itself.
   """
   if not bool(sample.symmetric):
     return sample
@@ -236,14 +225,20 @@ def color_jitter(
   return out_image, out_colors
 
 
+# Which training images get `rgb_noise.rgb_add_noise`: every one (AG-Pose), the rendered
+# CAMERA ones only (VI-Net), none.
+RGB_NOISE_MODES = ("all", "synthetic", "none")
+
+
 class AugmentConfig(NamedTuple):
   """The augmentation switches `augment_train` reads (picklable, unlike a ConfigDict)."""
 
   rotation_deg: float = 20.0  # per-Euler-axis pose perturbation; 0 turns it off
   point_jitter: float = 0.001  # sigma (m); clipped at 5 sigma; 0 turns it off
   color_jitter: tuple[float, float, float, float] | None = (0.2, 0.2, 0.2, 0.05)
-  object_scale: tuple[float, float] | None = None  # t/s network only: per-axis U(low, high)
   canonicalize: bool = True  # y-symmetric canonicalisation of R for symmetric categories
+  # rgb_add_noise on: every training image (AG-Pose), CAMERA images only (VI-Net), none.
+  rgb_noise: str = "all"
 
   @classmethod
   def from_config(cls, cfg: Any) -> "AugmentConfig":
@@ -263,13 +258,18 @@ class AugmentConfig(NamedTuple):
           f"augment.color_jitter must be (brightness, contrast, saturation, hue), "
           f"got {kw['color_jitter']}"
         )
-    if kw["object_scale"] is not None:
-      kw["object_scale"] = tuple(float(x) for x in kw["object_scale"])
+    if kw["rgb_noise"] not in RGB_NOISE_MODES:
+      raise ValueError(
+        f"augment.rgb_noise={kw['rgb_noise']!r}: choose one of {', '.join(RGB_NOISE_MODES)}"
+      )
     return cls(**kw)
 
 
 def augment_train(
-  sample: Sample, rng: np.random.Generator, cfg: AugmentConfig | Any = None
+  sample: Sample,
+  rng: np.random.Generator,
+  cfg: AugmentConfig | Any = None,
+  synthetic: bool = True,
 ) -> Sample:
   """All per-sample training augmentation, in VI-Net's order (see the module docstring).
 
@@ -278,6 +278,8 @@ def augment_train(
     rng: the only randomness.
     cfg: an `AugmentConfig`, or `config.augment` (converted with `AugmentConfig.from_config`);
       None: the defaults (the paper's).
+    synthetic: the sample comes from a rendered (CAMERA) image; `cfg.rgb_noise='synthetic'`
+      adds the image noise to those only (VI-Net).
 
   Returns:
     The augmented sample.
@@ -287,11 +289,12 @@ def augment_train(
     sample = jitter_points(sample, rng, sigma=cfg.point_jitter, clip=5.0 * cfg.point_jitter)
   if cfg.rotation_deg > 0:
     sample = perturb_rotation(sample, rng, max_deg=cfg.rotation_deg)
-  if cfg.object_scale is not None:
-    sample = perturb_scale(sample, rng, *cfg.object_scale)
   if cfg.canonicalize:
     sample = canonicalize_symmetric(sample)
   if cfg.color_jitter is not None and any(cfg.color_jitter):
     image, rgb = color_jitter(sample.image, sample.rgb, rng, *cfg.color_jitter)
+    sample = sample._replace(image=image, rgb=rgb)
+  if cfg.rgb_noise == "all" or (cfg.rgb_noise == "synthetic" and synthetic):
+    image, rgb = rgb_noise.rgb_add_noise(sample.image, sample.rgb, sample.pixel_index, rng)
     sample = sample._replace(image=image, rgb=rgb)
   return sample

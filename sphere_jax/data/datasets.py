@@ -12,6 +12,7 @@ import subprocess
 import sys
 
 import ml_collections
+import numpy as np
 
 from sphere_jax.config import HOUSECAT6D_CATEGORIES, NOCS_CATEGORIES
 from sphere_jax.data import pipeline
@@ -33,11 +34,11 @@ def categories(config: ml_collections.ConfigDict) -> tuple[str, ...]:
 
 def prepare(config: ml_collections.ConfigDict) -> None:
   """Makes sure the data a config reads is there: the synthetic set, then its record shards."""
-  _prepare_images(config)
+  prepare_images(config)
   _prepare_records(config)
 
 
-def _prepare_images(config: ml_collections.ConfigDict) -> None:
+def prepare_images(config: ml_collections.ConfigDict) -> None:
   """Generates the synthetic set if absent; checks that a real dataset's root exists.
 
   A finished generation leaves `synthetic_info.json`; a folder without it (an interrupted run)
@@ -85,17 +86,60 @@ def _prepare_images(config: ml_collections.ConfigDict) -> None:
 
 
 def _prepare_records(config: ml_collections.ConfigDict) -> None:
-  """Writes the training record shards of a config once (`records_info.json` marks done)."""
+  """Writes the training record shards of a config once; checks existing ones' fingerprint.
+
+  Shards made from other inputs (another root, a regenerated set, a fixed label file) stop the
+  run with the changed inputs named: they are never trained on and never overwritten.
+  """
   out = config.data.records
-  if not out or os.path.exists(os.path.join(out, "records_info.json")):
+  if not out:
     return
   from sphere_jax.data import records
 
+  now = records_fingerprint(config)
+  if os.path.exists(os.path.join(out, records.INFO_FILE)):
+    records.check_fingerprint(out, now)
+    return
   print(f"writing training record shards into {out} ...", flush=True)
+  write_config_records(config, out, fingerprint=now)
+
+
+def write_config_records(config: ml_collections.ConfigDict, out: str, **kwargs) -> dict:
+  """Writes the record shards of a single-source config's training set into `out`."""
+  from sphere_jax.data import records
+
+  if _check_name(config) == "real275":
+    raise ValueError(
+      "config.data.records: record shards serve single-source datasets (synthetic, camera25, "
+      "housecat6d); real275 mixes CAMERA and REAL"
+    )
+  kwargs.setdefault("fingerprint", records_fingerprint(config))
   sources, _ = _png_train_sources(config)
-  if len(sources) != 1:
-    raise ValueError("config.data.records supports single-source datasets only")
-  records.write_records(sources[0], out)
+  return records.write_records(sources[0], out, **kwargs)
+
+
+def records_fingerprint(config: ml_collections.ConfigDict) -> dict:
+  """The inputs of a config's record shards (see `records.fingerprint`)."""
+  from sphere_jax.data import records
+
+  d = config.data
+  root = os.path.abspath(d.root)
+  name = _check_name(config)
+  folders = [os.path.join(root, "camera")] if name in ("synthetic", "camera25") else [root]
+  settings = {"data.name": name, "data.root": root}
+  if name == "housecat6d":
+    settings["data.fill_holes"] = bool(d.fill_holes)
+  else:
+    settings["data.use_composed_depth"] = bool(d.use_composed_depth)
+    if d.get("fill_holes_camera", False):  # only when on: older shards keep their fingerprint
+      settings["data.fill_holes_camera"] = True
+    folders.append(os.path.join(root, "camera_full_depths"))  # its presence picks the depth
+  info = os.path.join(root, "synthetic_info.json")  # the generator's sizes and seed
+  if os.path.isfile(info):
+    with open(info) as f:
+      settings["synthetic_info"] = json.load(f)
+  exclude = (d.records,) if d.records else ()
+  return records.fingerprint(folders, settings, exclude=exclude)
 
 
 def train_sources(config: ml_collections.ConfigDict):
@@ -103,17 +147,60 @@ def train_sources(config: ml_collections.ConfigDict):
   if config.data.records:
     from sphere_jax.data import records
 
-    return [records.RecordSource(config.data.records)], None
-  return _png_train_sources(config)
+    sources, weights = [records.RecordSource(config.data.records)], None
+  else:
+    sources, weights = _png_train_sources(config)
+  return [CheckedLabels(s, config.model.num_classes) for s in sources], weights
+
+
+class CheckedLabels:
+  """A source whose records are refused, naming the file, when a label could not train.
+
+  A NaN or infinite rotation, translation or size, a zero size, or a class id outside
+  [0, num_classes) would make a loss non-finite (or gather garbage) steps later, with no file
+  named; here the error names the image's file prefix and the field. Every other attribute
+  (`root`, `prefix`, `image_ids`, ...) is the wrapped source's. Picklable.
+  """
+
+  def __init__(self, inner, num_classes: int):
+    self.inner, self.num_classes = inner, int(num_classes)
+
+  def __getattr__(self, name):
+    if name.startswith("__") or name == "inner":  # unpickling: before `inner` is set
+      raise AttributeError(name)
+    return getattr(self.inner, name)
+
+  def __len__(self) -> int:
+    return len(self.inner)
+
+  def __getitem__(self, index):
+    record = self.inner[index]
+    if record is None:
+      return None
+    for field in ("rotation", "translation", "size"):
+      value = np.asarray(getattr(record, field))
+      if not np.all(np.isfinite(value)):
+        raise ValueError(f"{record.source}: label {field} is not finite: {value.tolist()}")
+    if not np.linalg.norm(record.size) > 0:  # the rotation branch divides by ||s||
+      raise ValueError(f"{record.source}: label size is zero: {record.size.tolist()}")
+    if not 0 <= int(record.category) < self.num_classes:
+      raise ValueError(
+        f"{record.source}: class id {int(record.category)} outside [0, {self.num_classes})"
+      )
+    return record
 
 
 def _png_train_sources(config: ml_collections.ConfigDict):
   d = config.data
   name = _check_name(config)
+  # CAMERA depth holes filled as REAL's when data.fill_holes_camera (AG-Pose, VI-Net).
+  camera_kw = dict(
+    use_composed_depth=d.use_composed_depth, fill_holes=bool(d.get("fill_holes_camera", False))
+  )
   if name in ("synthetic", "camera25"):
-    return [nocs.NocsTrainSource(d.root, "camera", use_composed_depth=d.use_composed_depth)], None
+    return [nocs.NocsTrainSource(d.root, "camera", **camera_kw)], None
   if name == "real275":
-    camera = nocs.NocsTrainSource(d.root, "camera", use_composed_depth=d.use_composed_depth)
+    camera = nocs.NocsTrainSource(d.root, "camera", **camera_kw)
     real = nocs.NocsTrainSource(d.root, "real", fill_holes=d.fill_holes)
     return [camera, real], list(d.mix_ratio)
   return [housecat6d.HouseCat6DTrainSource(d.root, fill_holes=d.fill_holes)], None
@@ -133,6 +220,7 @@ def train_dataset(config, *, batch_size: int, shard_index: int = 0, shard_count:
     num_workers=config.data.num_workers,
     shard_index=shard_index,
     shard_count=shard_count,
+    draw=config.data.get("draw", "image"),
   )
 
 
@@ -141,8 +229,21 @@ def test_source(config: ml_collections.ConfigDict):
   d = config.data
   name = _check_name(config)
   if name == "housecat6d":
+    if d.test_masks != "gt":  # AG-Pose provider/housecat6d_dataset.py: GT instance masks
+      raise ValueError(
+        f"config.data.test_masks={d.test_masks!r}: HouseCat6D is evaluated on its GT instance "
+        "masks (no Mask R-CNN results exist for it); use test_masks='gt'"
+      )
     return housecat6d.HouseCat6DTestSource(d.root, fill_holes=d.fill_holes)
   dataset = "REAL275" if name == "real275" else "CAMERA25"
   return nocs.NocsTestSource(
-    d.root, dataset, masks=d.test_masks, fill_holes=d.fill_holes and name == "real275"
+    d.root,
+    dataset,
+    masks=d.test_masks,
+    results_dir=d.get("test_results") or None,  # '' = segmentation_results/<dataset>
+    # REAL275 test depth is filled (VI-Net, AG-Pose); CAMERA25's is composed and filled as
+    # AG-Pose `TestDataset` does when the config asks (use_composed_depth, fill_holes_camera).
+    fill_holes=(d.fill_holes and name == "real275")
+    or (name != "real275" and bool(d.get("fill_holes_camera", False))),
+    use_composed_depth=bool(d.use_composed_depth),
   )

@@ -4,22 +4,33 @@ A source is anything with `__len__` and `__getitem__(i) -> InstanceRecord` that 
 workers are spawned processes): a format reader such as `formats.nocs.NocsTrainSource`, or a
 plain list of records.
 
-Training, per process (DESIGN.md §5, jax-notes §8):
+Training, per process:
 
-    per source k: range(len)[shard_index::shard_count] -> shuffle -> repeat   (indices only)
-    MapDataset.mix(weights)   deterministic interleave, e.g. CAMERA:REAL 3:1 (predecessors §3.2)
-    random_map: source[j] -> sample_instance -> augment_train
+    per source k: range(images)[shard_index::shard_count] -> shuffle -> repeat   (indices only)
+    MapDataset.mix(weights)   deterministic interleave, e.g. CAMERA:REAL 3:1 (VI-Net's 75 % / 25 %
+                              synthetic/real per epoch, AG-Pose's 30 + 10 per batch)
+    random_map: a random instance of image i -> source[j] -> sample_instance -> augment_train
     batch(B, drop_remainder)  -> types.Batch
     to_iter_dataset -> mp_prefetch(num_workers) -> skip bookkeeping in the main process
+
+- The draw: every epoch visits each image once, in random order, and takes one instance of it at
+  random (`draw='image'`), as JiehongLin/VI-Net `provider/dataset.py` and Leeiieeo/AG-Pose
+  `provider/nocs_dataset.py` do (`reset` draws image indices; `__getitem__` takes
+  `np.random.randint(0, num_instance)`): an instance of an image with few instances is drawn
+  more often than one of a crowded image. `draw='instance'` visits every instance once per epoch
+  instead. A source tells the image of each record through `image_ids` (the NOCS and HouseCat6D
+  readers, record shards); a plain list of records is grouped by `InstanceRecord.source`.
 
 - Determinism: every random draw comes from grain's per-position generator (seeded by `seed` and
   the shard) and batching happens before the worker split, so batch b is the same for any
   `num_workers`.
 - Skips: an instance with 16 or fewer valid pixels (or one its reader returns as None) is
-  replaced by the next index of the same source (then the next, ...), deterministically; the
-  skip counts travel with the batch and are added to `skip_counter` in the main process.
+  replaced by a random instance of the next image of the same source (the next instance with
+  `draw='instance'`), deterministically; the skip counts travel with the batch and are added to
+  `skip_counter` in the main process.
 - Not here: the rotation branch's normalisation noise (`config.augment.translation`, `.scale`)
-  is drawn by the train step inside jit (see `augment`).
+  and the t/s network's scale and shift (`.ts_scale`, `.ts_shift`) are drawn by the train step
+  inside jit (see `augment`).
 - Sharding: each process takes a disjoint slice of every source, so a global epoch is split
   across processes; feed each process's batch to `jax.make_array_from_process_local_data`.
 - Checkpointing: `iter(ds)` gives a grain `DatasetIterator`; save its position with
@@ -79,21 +90,90 @@ def _derive_seed(*ints: int) -> int:
   return int(np.random.SeedSequence([int(i) for i in ints]).generate_state(1)[0])
 
 
-class _TrainElement:
-  """(source id, index) + rng -> (augmented Sample, skip counts). Picklable."""
+DRAW_MODES = ("image", "instance")
 
-  def __init__(self, sources, num_points, crop_size, augment_cfg):
+
+def image_groups(source: Any) -> np.ndarray:
+  """(len(source),) int64 image of each record, numbered 0..images-1 in order of appearance.
+
+  From the source's `image_ids` (NOCS / HouseCat6D readers, record shards); a list or tuple of
+  `InstanceRecord`s is grouped by `.source` (the image's file prefix; a None entry is an image
+  of its own).
+
+  Raises:
+    DataError: naming the source, when it cannot tell (e.g. record shards written before they
+      stored it).
+  """
+  ids = getattr(source, "image_ids", None)
+  if ids is None and isinstance(source, (list, tuple)):
+    ids = [f"\0{i}" if r is None else str(r.source) for i, r in enumerate(source)]
+  if ids is None:
+    raise DataError(
+      f"{_describe(source)} does not say which image each record comes from (no `image_ids`; "
+      "record shards written by an older version): delete the shards (train.py rewrites "
+      "them), or draw uniformly over instances with --config.data.draw=instance"
+    )
+  ids = np.asarray(ids).reshape(-1)
+  if len(ids) != len(source):
+    raise DataError(f"{_describe(source)}: {len(ids)} image ids for {len(source)} records")
+  # Numbered in order of first appearance, so that "the next image" (the replacement of an
+  # unusable one) is the next in the source's own order.
+  _, first, inverse = np.unique(ids, return_index=True, return_inverse=True)
+  rank = np.empty(len(first), np.int64)
+  rank[np.argsort(first, kind="stable")] = np.arange(len(first))
+  return rank[inverse.reshape(-1)]
+
+
+class _ImageIndex:
+  """The instances of each image of one source (CSR): a random instance of image i. Picklable."""
+
+  def __init__(self, image_of: np.ndarray):
+    self.order = np.argsort(image_of, kind="stable").astype(np.int64)
+    counts = np.bincount(image_of)
+    self.starts = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+
+  def __len__(self) -> int:
+    return len(self.starts) - 1
+
+  def pick(self, image: int, rng: np.random.Generator) -> int:
+    lo, hi = self.starts[image], self.starts[image + 1]
+    return int(self.order[lo + rng.integers(hi - lo)])
+
+
+def _is_synthetic(source: Any) -> bool | None:
+  """Whether a source holds rendered (CAMERA) images; None when it cannot tell."""
+  flag = getattr(source, "synthetic", None)
+  if flag is not None:
+    return bool(flag)
+  kind = getattr(source, "source", None)  # NocsTrainSource: 'camera' | 'real'
+  if kind in ("camera", "real"):
+    return kind == "camera"
+  if type(source).__name__.startswith("HouseCat6D"):
+    return False
+  return None
+
+
+class _TrainElement:
+  """(source id, image or record index) + rng -> (augmented Sample, skip counts). Picklable."""
+
+  def __init__(self, sources, num_points, crop_size, augment_cfg, images=None, synthetic=None):
     self.sources = list(sources)
     self.num_points = num_points
     self.crop_size = crop_size
     self.augment_cfg = augment_cfg
+    self.images = list(images) if images is not None else [None] * len(self.sources)
+    self.synthetic = list(synthetic) if synthetic is not None else [True] * len(self.sources)
 
   def __call__(self, element: tuple[int, int], rng: np.random.Generator):
     source_id, index = element
     source = self.sources[source_id]
+    images = self.images[source_id]
     skips = sample_lib.SkipCounter()
     for attempt in range(MAX_RESAMPLE):
-      j = (int(index) + attempt) % len(source)
+      if images is None:
+        j = (int(index) + attempt) % len(source)
+      else:  # a random instance of the image (VI-Net / AG-Pose `__getitem__`)
+        j = images.pick((int(index) + attempt) % len(images), rng)
       record = _read(source, j)
       if record is None:
         skips.record("no_record", f"record {j} of {_describe(source)}")
@@ -103,7 +183,9 @@ class _TrainElement:
           record, self.num_points, self.crop_size, rng, skips=skips
         )
         if sample is not None:
-          sample = augment_lib.augment_train(sample, rng, self.augment_cfg)
+          sample = augment_lib.augment_train(
+            sample, rng, self.augment_cfg, synthetic=self.synthetic[source_id]
+          )
       except Exception as e:
         raise DataError(f"sampling {record.source!r} (record {j}) failed: {e!r}") from e
       if sample is not None:
@@ -147,7 +229,7 @@ def mixed_indices(
   `weights` (3:1 gives exactly 3 of source 0 per 1 of source 1 in every run of 4).
 
   Args:
-    lengths: number of records of each source.
+    lengths: number of items (images, or records) of each source.
     weights: mixing proportions, one per source (default: equal).
     seed: shuffle seed.
     shard_index: this process (jax.process_index()).
@@ -194,6 +276,8 @@ def make_train_dataset(
   shard_count: int = 1,
   skip_counter: sample_lib.SkipCounter | None = None,
   prefetch_batches: int = 2,
+  draw: str = "image",
+  synthetic: Sequence[bool] | None = None,
 ) -> grain.IterDataset:
   """The infinite training stream of fixed-shape `Batch`es of this process.
 
@@ -210,6 +294,10 @@ def make_train_dataset(
     shard_count: number of processes (jax.process_count()).
     skip_counter: receives the counts of skipped instances as batches are consumed.
     prefetch_batches: batches decoded ahead per worker (or in the main process).
+    draw: 'image' (a random image, then a random instance in it; VI-Net, AG-Pose) or
+      'instance' (every instance once per epoch); see the module docstring.
+    synthetic: per source, whether its images are rendered (CAMERA), for
+      `augment.rgb_noise='synthetic'`; default: what the readers say (`NocsTrainSource.source`).
 
   Returns:
     An IterDataset of `types.Batch` of NumPy arrays; `iter()` it for a checkpointable iterator.
@@ -217,10 +305,24 @@ def make_train_dataset(
   cfg = augment_lib.AugmentConfig.from_config(
     augment_lib.AugmentConfig() if augment_cfg is None else augment_cfg
   )
+  if draw not in DRAW_MODES:
+    raise ValueError(f"data.draw={draw!r}: choose one of {', '.join(DRAW_MODES)}")
+  if synthetic is None:
+    synthetic = [_is_synthetic(s) for s in sources]
+    unknown = [_describe(s) for s, flag in zip(sources, synthetic) if flag is None]
+    if unknown and cfg.rgb_noise == "synthetic":
+      raise DataError(
+        f"augment.rgb_noise='synthetic' adds noise to rendered images only, but {unknown} do "
+        "not say whether theirs are rendered: pass `synthetic=` or choose rgb_noise all / none"
+      )
+  if len(synthetic) != len(sources):
+    raise ValueError(f"synthetic {list(synthetic)}: need one flag per source ({len(sources)})")
+  images = [_ImageIndex(image_groups(s)) for s in sources] if draw == "image" else None
+  lengths = [len(i) for i in images] if images is not None else [len(s) for s in sources]
   indices = mixed_indices(
-    [len(s) for s in sources], weights, seed=seed, shard_index=shard_index, shard_count=shard_count
+    lengths, weights, seed=seed, shard_index=shard_index, shard_count=shard_count
   )
-  element = _TrainElement(sources, num_points, crop_size, cfg)
+  element = _TrainElement(sources, num_points, crop_size, cfg, images, synthetic)
   ds = indices.random_map(element, seed=_derive_seed(seed, shard_index, 1))
   ds = ds.batch(batch_size, drop_remainder=True, batch_fn=_stack_with_skips)
   return _finish(ds, num_workers, prefetch_batches, skip_counter)

@@ -41,7 +41,6 @@ import functools
 import glob
 import multiprocessing
 import os
-import pickle
 import sys
 from typing import NamedTuple
 
@@ -49,7 +48,7 @@ import cv2
 import numpy as np
 import tqdm
 
-from sphere_jax.data.formats import images, nocs
+from sphere_jax.data.formats import images, nocs, safe_pickle
 
 SPLITS = {
   "camera_train": ("camera", "train"),
@@ -156,8 +155,10 @@ def _load_model_points(path: str) -> dict[str, np.ndarray]:
   """model id -> (1024, 3) points of an obj_models pickle; {} if absent. Once per process."""
   if not os.path.isfile(path):
     return {}
-  with open(path, "rb") as f:
-    return pickle.load(f)
+  points = safe_pickle.read(path, what="object model points")  # plain data only, never code
+  if not isinstance(points, dict):
+    raise ValueError(f"{path} holds a {type(points).__name__}, expected a dict model id -> points")
+  return points
 
 
 class ModelSizes:

@@ -1,4 +1,4 @@
-"""Per-instance record shards: a training sample that costs no image decoding (issue 6).
+"""Per-instance record shards: a training sample that costs no image decoding.
 
 Decoding four PNGs per sample (colour, depth, mask, and the label pickle) caps a data worker at
 a few dozen samples/s. `write_records` does that decoding once and stores, per instance, only
@@ -23,27 +23,36 @@ shifted intrinsics give the same back-projection, and the pixels are those of th
 source; `pipeline.make_train_dataset` takes a `RecordSource` in place of a format reader, with
 no other change. Instances the reader returns as None are not written.
 
-  python -m sphere_jax.data.records --config configs/synthetic.py --out data/synthetic_records
-  python -m sphere_jax.data.records --root data/synthetic --out DIR      (CAMERA-layout root)
+Fingerprint. `records_info.json` holds the fingerprint of what made the shards (`fingerprint`):
+sizes and modification times of the label, list and info files (*.pkl, *.txt, *.json) under the
+source's folders, digested per folder, plus settings that change a record (dataset name, root,
+depth choices, the synthetic generator's info file). Sampling settings (num_points, crop_size,
+augmentation) are not in it: records hold the instance before sampling, so one set of shards
+serves every sampling config. `check_fingerprint` compares a folder's shards with the inputs
+as they are now and names what changed; `sphere_jax.data.datasets.prepare` stops on a mismatch
+(never trains on stale shards, never overwrites them).
+
+Written with (the CLI lives in `sphere_jax.data.build_records`, which knows the datasets):
+
+  python -m sphere_jax.data.build_records --config configs/synthetic.py --out data/synthetic_records
 """
 
-import argparse
+import hashlib
 import io
 import json
 import os
-import sys
-import time
-from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
-from sphere_jax.config import load_config_file
 from sphere_jax.data import sample as sample_lib
 from sphere_jax.data.types import InstanceRecord
 
 FORMAT_VERSION = 1
 INFO_FILE = "records_info.json"
+# (num_records,) int32: the image each record comes from (its `source` prefix), for the
+# training draw "a random image, then a random instance in it" (`pipeline.image_groups`).
+IMAGE_IDS_FILE = "image_ids.npy"
 _META_SIZE = 27
 
 
@@ -118,7 +127,13 @@ def _shard_paths(root: str, num_shards: int) -> list[str]:
 
 
 def write_records(
-  source: Any, out: str, *, shard_size: int = 2000, limit: int | None = None, progress=None
+  source: Any,
+  out: str,
+  *,
+  shard_size: int = 2000,
+  limit: int | None = None,
+  progress=None,
+  fingerprint: dict | None = None,
 ) -> dict:
   """Writes every usable instance of `source` (`__len__`, `__getitem__ -> InstanceRecord|None`).
 
@@ -128,6 +143,7 @@ def write_records(
     shard_size: instances per ArrayRecord file.
     limit: write only the first `limit` instances of `source` (benchmarks, tests).
     progress: optional callable(done, total).
+    fingerprint: `fingerprint(...)` of the inputs, stored in records_info.json.
 
   Returns:
     The contents of records_info.json.
@@ -137,18 +153,20 @@ def write_records(
   if shard_size < 1:
     raise ValueError(f"write_records: shard_size={shard_size} must be >= 1")
   total = len(source) if limit is None else min(limit, len(source))
-  encoded, skipped = [], 0
+  encoded, skipped, images = [], 0, []
   for i in range(total):
     record = source[i]
     if record is None:
       skipped += 1
     else:
       encoded.append(encode_instance(record))
+      images.append(str(record.source))
     if progress is not None:
       progress(i + 1, total)
   if not encoded:
     raise ValueError(f"write_records: no usable instance in the first {total} of {source!r}")
   os.makedirs(out, exist_ok=True)
+  _remove_old_shards(out)
   num_shards = -(-len(encoded) // shard_size)
   paths = _shard_paths(out, num_shards)
   for k, path in enumerate(paths):
@@ -162,10 +180,104 @@ def write_records(
     "skipped": skipped,
     "shards": [os.path.basename(p) for p in paths],
     "source": f"{type(source).__name__}({getattr(source, 'root', '')!s})",
+    "fingerprint": fingerprint,
+    "image_ids": IMAGE_IDS_FILE,
   }
-  with open(os.path.join(out, INFO_FILE), "w") as f:
+  _, first, image_ids = np.unique(np.asarray(images), return_index=True, return_inverse=True)
+  rank = np.argsort(np.argsort(first, kind="stable"))  # images numbered in order of appearance
+  np.save(os.path.join(out, IMAGE_IDS_FILE), rank[image_ids.reshape(-1)].astype(np.int32))
+  tmp = os.path.join(out, INFO_FILE + ".tmp")
+  with open(tmp, "w") as f:
     json.dump(info, f, indent=1)
+  os.replace(tmp, os.path.join(out, INFO_FILE))  # written last: the shards are complete
   return info
+
+
+def _remove_old_shards(out: str) -> None:
+  """Before a rewrite: the info file first (no reader trusts a half-rewritten folder)."""
+  info_path = os.path.join(out, INFO_FILE)
+  if not os.path.exists(info_path):
+    return
+  with open(info_path) as f:
+    old = json.load(f)
+  os.remove(info_path)
+  for name in old.get("shards", []):
+    path = os.path.join(out, os.path.basename(name))
+    if os.path.exists(path):
+      os.remove(path)
+
+
+# Files whose size and time enter the fingerprint: labels, list files, info files.
+FINGERPRINT_SUFFIXES = (".pkl", ".txt", ".json")
+
+
+def fingerprint(folders: list[str], settings: dict, *, exclude: tuple[str, ...] = ()) -> dict:
+  """What made a set of shards: per-folder digests of the inputs' sizes and times, `settings`.
+
+  Args:
+    folders: source folders to walk (e.g. `<root>/camera`); every file ending in
+      FINGERPRINT_SUFFIXES below them enters as (name, size, mtime in ns).
+    settings: JSON values that change a record (dataset name, root, depth choices, ...).
+    exclude: folders not to walk (the record folder itself, when it lies inside a root).
+
+  Returns:
+    {"settings": settings, "files": {folder: [file count, sha256 of the listing]}}.
+  """
+  skip = {os.path.abspath(e) for e in exclude}
+  files = {}
+  for top in folders:
+    top = os.path.abspath(top)
+    if not os.path.isdir(top):
+      files[top] = [0, "missing"]
+      continue
+    for folder, dirs, names in os.walk(top):
+      dirs[:] = sorted(d for d in dirs if os.path.join(folder, d) not in skip)
+      lines = []
+      for name in sorted(names):
+        if name.endswith(FINGERPRINT_SUFFIXES):
+          st = os.stat(os.path.join(folder, name))
+          lines.append(f"{name}\t{st.st_size}\t{st.st_mtime_ns}\n")
+      if lines:
+        files[folder] = [len(lines), hashlib.sha256("".join(lines).encode()).hexdigest()]
+  return {"settings": settings, "files": files}
+
+
+def fingerprint_changes(saved: dict | None, now: dict) -> list[str]:
+  """What differs between a stored fingerprint and the inputs now, one line each."""
+  if not saved:
+    return ["the shards were written without a fingerprint (by an older version)"]
+  changes = []
+  old_settings, new_settings = saved.get("settings", {}), now.get("settings", {})
+  for key in sorted(set(old_settings) | set(new_settings)):
+    if old_settings.get(key) != new_settings.get(key):
+      changes.append(f"{key}: {old_settings.get(key)!r} -> {new_settings.get(key)!r}")
+  old_files, new_files = saved.get("files", {}), now.get("files", {})
+  for folder in sorted(set(old_files) | set(new_files)):
+    old, new = old_files.get(folder), new_files.get(folder)
+    if old is None:
+      changes.append(f"{folder}: label/list files that were not there before ({new[0]})")
+    elif new is None:
+      changes.append(f"{folder}: its label/list files are gone")
+    elif old != new:
+      changes.append(
+        f"{folder}: label/list files changed (sizes or times; {old[0]} files then, {new[0]} now)"
+      )
+  return changes
+
+
+def check_fingerprint(root: str, now: dict) -> None:
+  """ValueError naming every changed input if the shards in `root` were made from others."""
+  info_path = os.path.join(root, INFO_FILE)
+  with open(info_path) as f:
+    saved = json.load(f).get("fingerprint")
+  changes = fingerprint_changes(saved, now)
+  if changes:
+    lines = "".join(f"\n  {c}" for c in changes)
+    raise ValueError(
+      f"the record shards in {root} were written from other inputs than the config's:{lines}\n"
+      f"training on them would use the old data. Delete {root} (it is rewritten on the next "
+      "run), or set --config.data.records to another folder."
+    )
 
 
 class RecordSource:
@@ -180,7 +292,8 @@ class RecordSource:
     info_path = os.path.join(self.root, INFO_FILE)
     if not os.path.isfile(info_path):
       raise FileNotFoundError(
-        f"{info_path} not found: write the records with `python -m sphere_jax.data.records`"
+        f"{info_path} not found: write the records with "
+        "`python -m sphere_jax.data.build_records`"
       )
     with open(info_path) as f:
       self.info = json.load(f)
@@ -204,50 +317,15 @@ class RecordSource:
   def __len__(self) -> int:
     return int(self.info["num_records"])
 
+  @property
+  def image_ids(self) -> np.ndarray | None:
+    """(len,) int32 image of each record; None for shards written before it was stored."""
+    if "image_ids" not in self.info:
+      return None
+    return np.load(os.path.join(self.root, self.info["image_ids"]), allow_pickle=False)
+
   def __getitem__(self, index: int) -> InstanceRecord:
     index = int(index)
     if not 0 <= index < len(self):
       raise IndexError(f"record index {index} out of range [0, {len(self)}) in {self.root}")
     return decode_instance(self._data_source()[index], f"record {index} of {self.root}")
-
-
-def record_sources(roots: Sequence[str]) -> list[RecordSource]:
-  return [RecordSource(r) for r in roots]
-
-
-def main(argv: list[str] | None = None) -> None:
-  parser = argparse.ArgumentParser(prog="python -m sphere_jax.data.records", description=__doc__)
-  group = parser.add_mutually_exclusive_group(required=True)
-  group.add_argument("--config", help="a config file: records of each of its training sources")
-  group.add_argument("--root", help="a CAMERA-layout root (camera/train_list.txt)")
-  parser.add_argument("--out", required=True, help="output folder (one subfolder per source)")
-  parser.add_argument("--shard-size", type=int, default=2000)
-  parser.add_argument("--limit", type=int, default=None, help="first N instances per source")
-  args = parser.parse_args(argv)
-
-  from sphere_jax.data import datasets
-  from sphere_jax.data.formats import nocs
-
-  if args.config:
-    config = load_config_file(args.config)
-    datasets.prepare(config)
-    sources, _ = datasets.train_sources(config)
-  else:
-    sources = [nocs.NocsTrainSource(args.root, "camera")]
-  for k, source in enumerate(sources):
-    out = os.path.join(args.out, f"{k}_{getattr(source, 'source', 'train')}")
-    start = time.time()
-
-    def progress(done, total, start=start, out=out):
-      if done == total or done % 200 == 0:
-        rate = done / max(time.time() - start, 1e-9)
-        print(f"\r{out}: {done}/{total} instances, {rate:.0f}/s", end="", file=sys.stderr)
-
-    info = write_records(
-      source, out, shard_size=args.shard_size, limit=args.limit, progress=progress
-    )
-    print(f"\nwrote {info['num_records']} records ({info['skipped']} skipped) to {out}")
-
-
-if __name__ == "__main__":
-  main()

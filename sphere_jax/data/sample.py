@@ -1,6 +1,6 @@
 """One annotated instance -> a fixed-size `Sample`: points, colours, pixel indices, crop, targets.
 
-This is the per-instance step that training and inference share (DESIGN.md §2, "points"):
+This is the per-instance step that training and inference share (docs/decisions.md#the-model):
 
 1. The crop window is the square window of AG-Pose/DPDN `get_bbox` around the record's box
    (`crop_window`), shifted to lie inside the image.
@@ -12,10 +12,11 @@ This is the per-instance step that training and inference share (DESIGN.md §2, 
 4. Each is back-projected in metres, OpenCV camera frame: x = (u - cx) z / fx,
    y = (v - cy) z / fy, z = depth (u = column, v = row).
 5. Its colour is the image pixel / 255, and its pixel index is remapped from the window into the
-   S x S resized crop (predecessors §1.3): floor(row S / w) S + floor(col S / w), row/col relative
-   to the window, w = the window side. We evaluate the floor exactly in integers; the reference's
-   float form `np.floor(row * (S / w))` comes out one lower where row S / w is a whole number and
-   the float product rounds down (14 of the 3,120 rows of all 40..480 windows at S = 224).
+   S x S resized crop (docs/conventions.md#dinov2): floor(row S / w) S + floor(col S / w),
+   row/col relative to the window, w = the window side. We evaluate the floor exactly in
+   integers; the reference's float form `np.floor(row * (S / w))` comes out one lower where
+   row S / w is a whole number and the float product rounds down (14 of the 3,120 rows of all
+   40..480 windows at S = 224).
 
 Everything here is NumPy/OpenCV: it runs in grain worker processes.
 """
@@ -23,7 +24,6 @@ Everything here is NumPy/OpenCV: it runs in grain worker processes.
 import collections
 from collections.abc import Mapping
 
-import cv2
 import numpy as np
 
 from sphere_jax.data.types import InstanceRecord, Sample
@@ -209,6 +209,10 @@ def sample_instance(
   rgb = record.rgb[v, u].astype(np.float32) / 255.0
 
   crop = np.ascontiguousarray(record.rgb[rmin:rmax, cmin:cmax])
+  # Imported here, not at the top: `inference` imports this module, and the GPU benchmark
+  # runs inference on images without OpenCV (benchmarks/gpu_wheels.sh).
+  import cv2
+
   image = cv2.resize(crop, (crop_size, crop_size), interpolation=cv2.INTER_LINEAR)
 
   return Sample(

@@ -37,7 +37,7 @@ PUBLISHED = {
     ),
   },
 }
-# The paper's Table compare_error (REAL275): mean NOCS angle (deg) and distance (x100).
+# The paper's NOCS-error table (REAL275): mean NOCS angle (deg) and distance (x100).
 PUBLISHED_NOCS_ERRORS = {
   "DPDN (paper)": (16.62, 10.50),
   "AG-Pose (paper)": (10.36, 5.88),
@@ -132,7 +132,7 @@ def plot_ap_curves(metrics: nocs_metrics.NocsMetrics, path: str, title: str | No
 
 
 class NocsErrors(NamedTuple):
-  """Per-instance mean NOCS errors (the paper's Table compare_error). K instances."""
+  """Per-instance mean NOCS errors (the paper's NOCS-error table). K instances."""
 
   angle_deg: np.ndarray  # (K,) mean angle between predicted and GT NOCS vectors, degrees
   distance_cm: np.ndarray  # (K,) mean ||pred - gt|| x 100, in NOCS units (nominal "cm")
@@ -183,12 +183,28 @@ def nocs_errors(
 
 
 def nocs_error_table(rows: Mapping[str, NocsErrors | tuple[float, float]], digits: int = 2) -> str:
-  """Markdown version of the paper's Table compare_error (mean NOCS angle and distance)."""
+  """Markdown version of the paper's NOCS-error table (mean NOCS angle and distance)."""
   body = []
   for name, value in rows.items():
     angle, dist = value.mean() if isinstance(value, NocsErrors) else value
     body.append([name, _cell(angle, digits), _cell(dist, digits)])
   return _markdown(["Method", "Angle (deg)", "Distance (x100)"], body)
+
+
+MASKS = ("gt", "mrcnn")  # the detections a run was evaluated on
+
+
+def masked_name(name: str, masks: str) -> str:
+  """The row name of a run: a ground-truth-mask run says so ("... (GT masks)").
+
+  The paper's REAL275 / CAMERA25 rows use Mask R-CNN detections (paper §4.1); a GT-mask row
+  beside them without the label would compare easier inputs as if they were the same.
+  """
+  if masks not in MASKS:
+    raise ValueError(f"masks={masks!r}: choose one of {MASKS}")
+  if masks == "gt" and "GT masks" not in name:
+    return f"{name} (GT masks)"
+  return name
 
 
 class ReportFiles(NamedTuple):
@@ -206,6 +222,7 @@ def write_report(
   out_dir: str,
   *,
   name: str = "ours",
+  masks: str | None = None,
   baselines: Mapping[str, Run] | None = None,
   nocs_error: NocsErrors | None = None,
   columns: tuple[str, ...] = PAPER_COLUMNS,
@@ -216,12 +233,22 @@ def write_report(
   Args:
     metrics: the run to report.
     out_dir: created if needed.
-    name: the run's row name in table.md.
+    name: the run's row name in table.md (and the other tables and the plot title).
+    masks: the detections the run was evaluated on, 'gt' or 'mrcnn'; 'gt' appends
+      "(GT masks)" to `name` (`masked_name`). Required with `baselines`: published rows are
+      never tabled beside a run whose masks are not stated.
     baselines: extra rows for table.md, e.g. PUBLISHED["real275"].
     nocs_error: optional NOCS errors of the run, tabled beside PUBLISHED_NOCS_ERRORS.
     columns: table.md columns.
     verbose: print table.md and the per-category table.
   """
+  if masks is not None:
+    name = masked_name(name, masks)
+  elif baselines:
+    raise ValueError(
+      "write_report: pass masks='gt' or 'mrcnn' with baselines, so a ground-truth-mask run "
+      "is labelled beside the published rows"
+    )
   os.makedirs(out_dir, exist_ok=True)
   paths = {
     k: os.path.join(out_dir, f)

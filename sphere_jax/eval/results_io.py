@@ -1,21 +1,22 @@
 """Folders of standard NOCS result pickles: reading them and scoring them with a benchmark's rules.
 
 The files are the per-image pickles NOCS, VI-Net and AG-Pose write (and `runner.write_results`
-writes): a dict with `nocs_metrics.REQUIRED_KEYS`, or a list of such dicts. The checks of each
-dict's contents stay with `nocs_metrics.compute_metrics`, which scores in-memory results too;
-this module only adds what comes from files: unpickling, the path for messages, and VI-Net's
-default handle visibility.
+writes): a dict with `result_dicts.REQUIRED_KEYS`, or a list of such dicts. This module adds what
+comes from files: safe unpickling (`safe_pickle`: plain data only, never code from the file), the
+path for messages, VI-Net's default handle visibility, and the checks that only a file can fail
+(`result_dicts.check_result_fields`); `nocs_metrics.compute_metrics` then checks each dict's
+contents (`result_dicts.validate_result`), as it does for in-memory results.
 """
 
 import glob
 import os
-import pickle
 import warnings
 from typing import Any
 
 import numpy as np
 
-from sphere_jax.eval import nocs_metrics
+from sphere_jax.data.formats import safe_pickle
+from sphere_jax.eval import nocs_metrics, result_dicts
 
 
 def load_results(folder: str) -> list[dict[str, Any]]:
@@ -29,23 +30,16 @@ def load_results(folder: str) -> list[dict[str, Any]]:
     raise FileNotFoundError(f"no *.pkl result files under {folder!r}")
   results, filled = [], 0
   for path in paths:
-    try:
-      with open(path, "rb") as f:
-        try:
-          loaded = pickle.load(f)
-        except UnicodeDecodeError:  # Python 2 pickles of NumPy arrays
-          f.seek(0)
-          loaded = pickle.load(f, encoding="latin1")
-    except Exception as e:
-      raise ValueError(f"{path}: cannot unpickle ({type(e).__name__}: {e})") from e
+    loaded = safe_pickle.read(path, what="result file")  # latin1 retry for Python 2 pickles
     items = loaded if isinstance(loaded, list) else [loaded]
     for i, item in enumerate(items):
       source = path if isinstance(loaded, dict) else f"{path}[{i}]"
       if not isinstance(item, dict):
         raise ValueError(f"{source}: holds {type(item).__name__}, want a result dict")
-      missing = [k for k in nocs_metrics.REQUIRED_KEYS if k not in item]
+      missing = [k for k in result_dicts.REQUIRED_KEYS if k not in item]
       if missing:
         raise ValueError(f"{source}: result lacks keys {missing}")
+      result_dicts.check_result_fields(item, source)
       if "gt_handle_visibility" not in item:
         item["gt_handle_visibility"] = np.ones(len(item["gt_class_ids"]), dtype=np.int64)
         filled += 1

@@ -1,10 +1,17 @@
 """Runs a test set through a `Predictor` and writes one standard NOCS result pickle per image.
 
-The pickles carry the keys of predecessors.md §4-5 (gt_* copied from the test source, pred_*
-from the predictor, RTs with 3x3 = R ||s||, scales s / ||s||), so `evaluate.py --results` and
-other methods' scorers read them alike. Only valid detections (> 16 mask pixels with depth)
-are written as predictions: an image without one gets empty prediction arrays rather than
-VI-Net's identity-pose placeholders, which would only add false positives.
+The pickles carry the keys of the NOCS / SPD result files (SPD `evaluate.py`): gt_* copied
+from the test source, pred_* from the predictor, RTs with 3x3 = R ||s||, scales s / ||s||, so
+`evaluate.py --results` and other methods' scorers read them alike. Only valid detections
+(> 16 mask pixels with depth) are written as predictions: an image without one gets empty
+prediction arrays rather than VI-Net's identity-pose placeholders, which would only add false
+positives.
+
+Which detections are scored is the source's (`masks`): the paper's REAL275 / CAMERA25 protocol
+uses the Mask R-CNN segmentation results that DPDN uses (paper §4.1), 'mrcnn'; 'gt' puts the
+ground-truth instance masks in their place (HouseCat6D's protocol, AG-Pose
+`provider/housecat6d_dataset.py`). `RunStats.masks` carries the choice to the report, whose
+row names then say "GT masks".
 """
 
 import os
@@ -24,9 +31,10 @@ class RunStats(NamedTuple):
   instances: int
   skipped: int  # detections without enough valid depth pixels
   # With ground-truth masks, detection j is ground truth instance j, so the predicted NOCS
-  # can be scored directly (the paper's Table compare_error): per instance (K, M, 3) arrays.
+  # can be scored directly (the paper's NOCS-error table): per instance (K, M, 3) arrays.
   pred_nocs: np.ndarray | None
   gt_nocs: np.ndarray | None
+  masks: str  # 'gt' | 'mrcnn': which detections were estimated (the source's)
 
 
 def _write_pickle(path: str, result: dict) -> None:
@@ -59,10 +67,22 @@ def write_results(
   out_dir: str,
   *,
   max_images: int | None = None,
-  gt_masks: bool = False,
+  gt_masks: bool | None = None,
   progress: bool = True,
 ) -> RunStats:
-  """Predicts every test image of `source` and writes `<out_dir>/<image name>.pkl`."""
+  """Predicts every test image of `source` and writes `<out_dir>/<image name>.pkl`.
+
+  Args:
+    gt_masks: whether `source`'s detections are the ground-truth instances (then NOCS errors
+      are collected too); default: the source's own `masks` attribute ('gt' when it has none,
+      as HouseCat6D's source). A value contradicting the source raises ValueError.
+  """
+  source_masks = getattr(source, "masks", "gt")
+  if gt_masks is not None and gt_masks != (source_masks == "gt"):
+    raise ValueError(
+      f"write_results(gt_masks={gt_masks}) but the test source reads {source_masks!r} masks"
+    )
+  gt_masks = source_masks == "gt"
   cfg = predictor.config
   num = len(source) if max_images is None else min(max_images, len(source))
   pending: list[tuple[nocs.TestImage, np.ndarray]] = []
@@ -109,7 +129,7 @@ def write_results(
       flush()
   flush()
   cat = lambda xs: np.concatenate(xs) if xs else None
-  return RunStats(num, instances, skipped, cat(pred_nocs), cat(gt_nocs))
+  return RunStats(num, instances, skipped, cat(pred_nocs), cat(gt_nocs), source_masks)
 
 
 def _gt_nocs(predictor: Predictor, rotations: np.ndarray, symmetric: np.ndarray) -> np.ndarray:

@@ -1,6 +1,6 @@
 """Pose overlays: projected 3D boxes (prediction red, ground truth green) drawn with OpenCV.
 
-Boxes are the 8 corners of `nocs_metrics.box_corners(scales)` transformed by the 4x4 RT (which
+Boxes are the 8 corners of `iou.box_corners(scales)` transformed by the 4x4 RT (which
 carries the object scale, as in the result pickles) and projected with the pinhole intrinsics.
 Images are RGB uint8 (the project's convention); colours are given in the image's channel order.
 """
@@ -12,14 +12,14 @@ from typing import Any
 import cv2
 import numpy as np
 
-from sphere_jax.eval import nocs_metrics
+from sphere_jax.eval import iou
 
 PRED_COLOR = (255, 0, 0)  # red in RGB
 GT_COLOR = (0, 255, 0)  # green
 AXIS_COLORS = ((255, 0, 0), (0, 255, 0), (0, 0, 255))  # x, y, z
 
 # The 12 box edges: corner pairs (in box_corners order) whose signs differ in one coordinate.
-_SIGNS = nocs_metrics._CORNER_SIGNS
+_SIGNS = iou.CORNER_SIGNS
 BOX_EDGES = tuple(
   (i, j) for i in range(8) for j in range(i + 1, 8) if np.sum(_SIGNS[i] != _SIGNS[j]) == 1
 )
@@ -78,7 +78,7 @@ def draw_boxes(
   if len(rts) != len(scales):
     raise ValueError(f"{len(rts)} RTs but {len(scales)} scales")
   with np.errstate(invalid="ignore", divide="ignore"):  # w = 0 rows are skipped below
-    corners = nocs_metrics.transform_points(nocs_metrics.box_corners(scales), rts)
+    corners = iou.transform_points(iou.box_corners(scales), rts)
   corners = np.swapaxes(corners, 1, 2)
   edges = np.array(BOX_EDGES)
   for k in range(len(rts)):
@@ -88,9 +88,7 @@ def draw_boxes(
     if draw_axes:
       # Half-extent along each object axis, from the box centre.
       ends = np.diag(scales[k] / 2).T  # (3, 3): column a = end of axis a, object frame
-      origin_end = nocs_metrics.transform_points(
-        np.concatenate([np.zeros((3, 1)), ends], 1), rts[k]
-      )
+      origin_end = iou.transform_points(np.concatenate([np.zeros((3, 1)), ends], 1), rts[k])
       for a in range(3):
         _segments(
           image,

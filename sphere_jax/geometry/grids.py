@@ -1,4 +1,4 @@
-"""Spherical grids of the paper's grid ablation (Table ablation_grid), behind one interface.
+"""Spherical grids of the paper's grid ablation table, behind one interface, plus a registry.
 
 The model bins point directions into M cells and attaches one token to each cell's anchor:
 
@@ -34,6 +34,10 @@ Every `cell_of` maps xyz (..., 3) (any length, any float dtype) to int32 (...) c
 [0, M), is pure jnp and jit/vmap-able. For all grids the zero vector is binned as +z
 (into the cell containing the north pole) and a direction with a non-finite component
 gets -1, an id that `jax.ops.segment_*` and `projection.project_to_cells` drop.
+
+A research fork adds a grid with `@register(name)` on a factory returning a `SphericalGrid`
+(`voronoi_grid` makes one from any anchors) and selects it with `config.model.grid = name`;
+CONTRIBUTING.md has a tested example.
 """
 
 import functools
@@ -169,7 +173,24 @@ def super_fibonacci_grid(num_cells: int = 768) -> SphericalGrid:
 
 @functools.cache
 def _super_fibonacci_grid(num_cells: int) -> SphericalGrid:
-  anchors = _frozen(fibonacci_anchors(num_cells))
+  return voronoi_grid("super_fibonacci", fibonacci_anchors(num_cells))
+
+
+# --- Voronoi cells of any anchors ---------------------------------------------------------
+
+
+def voronoi_grid(name: str, anchors) -> SphericalGrid:
+  """The grid whose cells are the Voronoi cells of `anchors` (M, 3) unit vectors.
+
+  A direction goes to its nearest anchor (largest dot product; ties to the lowest index). This
+  is the Super-Fibonacci grid's rule, and the quickest way to try a new set of anchors.
+  """
+  anchors = np.asarray(anchors, np.float64)
+  if anchors.ndim != 2 or anchors.shape[1] != 3 or len(anchors) < 1:
+    raise ValueError(f"{name}: anchors must have shape (M, 3), got {anchors.shape}.")
+  if not np.all(np.abs(np.linalg.norm(anchors, axis=1) - 1) < 1e-6):
+    raise ValueError(f"{name}: anchors must be finite unit vectors.")
+  anchors = _frozen(anchors)
 
   @jax.jit  # also when called eagerly, so that the scores below stay fused
   def cell_of(xyz):
@@ -184,10 +205,34 @@ def _super_fibonacci_grid(num_cells: int) -> SphericalGrid:
     cell = jnp.argmax(scores, axis=-1).astype(jnp.int32)  # zero vector: all 0 -> anchor 0
     return jnp.where(_finite(xyz), cell, -1)
 
-  return SphericalGrid("super_fibonacci", num_cells, anchors, cell_of)
+  return SphericalGrid(name, len(anchors), anchors, cell_of)
 
 
 # --- Selection by name -------------------------------------------------------------------
+
+# Grids added by research forks: name -> factory(**get's keyword arguments) -> SphericalGrid.
+_REGISTERED: dict[str, Callable[..., SphericalGrid]] = {}
+
+
+def register(name: str):
+  """Decorator: makes `factory(**grid_fields) -> SphericalGrid` the grid `model.grid = name`.
+
+  The factory is called with `get`'s keyword arguments (nside, nest, equirect_shape,
+  fibonacci_cells) and reads those it needs; the model caches the grid it returns.
+  """
+
+  def decorate(factory):
+    if name in GRID_NAMES or name in _REGISTERED:
+      raise ValueError(f"grids: a grid named {name!r} already exists")
+    _REGISTERED[name] = factory
+    return factory
+
+  return decorate
+
+
+def names() -> tuple[str, ...]:
+  """The built-in grid names, then the registered ones."""
+  return GRID_NAMES + tuple(_REGISTERED)
 
 
 def get(
@@ -212,4 +257,12 @@ def get(
     return equirectangular_grid(*shape)
   if name == "super_fibonacci":
     return super_fibonacci_grid(fibonacci_cells)
-  raise ValueError(f"Unknown grid {name!r}; choose one of {', '.join(GRID_NAMES)}.")
+  if name in _REGISTERED:
+    grid = _REGISTERED[name](
+      nside=nside, nest=nest, equirect_shape=equirect_shape, fibonacci_cells=fibonacci_cells
+    )
+    if not isinstance(grid, SphericalGrid):
+      kind = type(grid).__name__
+      raise TypeError(f"grid {name!r}: its factory returned a {kind}, not a SphericalGrid")
+    return grid
+  raise ValueError(f"Unknown grid {name!r}; choose one of {', '.join(names())}.")

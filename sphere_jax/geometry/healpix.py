@@ -19,7 +19,10 @@ order as the C++ code and stop XLA from changing their rounding: `lax.optimizati
 keeps it from contracting a product and a sum into one FMA, from rewriting `a / 3` as
 `a * (1/3)` and from rewriting `1 / sqrt(r)` as `rsqrt(r)` (all three happen on CPU; without
 the barriers 35,710 of 876,300 constructed boundary directions disagreed with healpy, with
-them none). The one operation we cannot pin down is `atan2`: XLA's float64 atan2 differs
+them none). A divisor goes through its barrier at full shape: a barrier on a scalar still
+leaves `x / broadcast(b)`, which jaxlib 0.11.2's XLA (not 0.12's) rewrites as
+`x * broadcast(1/b)`, one ulp off and one ring off for 8 boundary directions at nside 1024.
+The one operation we cannot pin down is `atan2`: XLA's float64 atan2 differs
 from glibc's by one ulp on ~7% of inputs, so a direction within ~1e-16 rad of an azimuthal
 cell edge could land in the neighbouring cell (none did among ~300k constructed boundary
 directions at random azimuth). Checked on CPU only; GPU kernels use other atan2/sqrt code.
@@ -144,7 +147,9 @@ def _vec2pix(xyz, order, nest: bool):
   jm_eq = _trunc_int(temp1 + temp2)
 
   # Polar caps. C++ switches to the sin(theta) form above 0.99 for accuracy near the poles.
-  three = _barrier(c(3))
+  # The divisor is broadcast before its barrier, so no `x / broadcast(3)` is left for XLA
+  # to turn into `x * (1/3)` (module docstring).
+  three = _barrier(jnp.full_like(za, 3))
   cap_scale = jnp.where(
     za > c(0.99),
     c(n) * sth / _barrier(jnp.sqrt((1 + za) / three)),

@@ -1,30 +1,34 @@
 """PointNet++ point operations in plain jnp, one point cloud at a time.
 
-These replace the CUDA ops of the PointNet++ code that VI-Net and SpherePose build on
-(predecessors.md §1.4) with the same index semantics, so weights and behaviour carry over:
+These replace the CUDA ops of the PointNet++ code that VI-Net, DPDN and AG-Pose ship
+(`lib/pointnet2/_ext_src/src/*.cu` in JiehongLin/VI-Net, `model/pointnet2/_ext_src/src/*.cu` in
+Leeiieeo/AG-Pose and JiehongLin/Self-DPDN) with the same index semantics, so weights and
+behaviour carry over:
 
-* farthest point sampling starts at index 0 and skips points with squared norm <= 1e-3
-  (the kernel's `if (mag <= 1e-3) continue;`);
+* farthest point sampling starts at index 0 and, optionally, skips points with squared norm
+  <= 1e-3: AG-Pose's and DPDN's kernel keep `if (mag <= 1e-3) continue;`, VI-Net's has it
+  commented out, so each network picks the rule of the code it comes from (config
+  `model.pointnet2.fps_skip_origin`, `model.tsnet.fps_skip_origin`);
 * ball query takes the first k points in index order with d^2 < r^2 (strict), pads with the
   first hit, and returns index 0 everywhere when there is no hit;
 * 3-NN interpolation weights by 1 / (d + 1e-8) with Euclidean d, normalised to sum 1.
 
 Everything is brute force over dense distance matrices (about 2k points per object: brute force
-beats trees, jax-notes §5). Static sizes (`n`, `k`) are Python ints. Callers `jax.vmap` over the
+beats trees on accelerators). Static sizes (`n`, `k`) are Python ints. Callers `jax.vmap` over the
 batch.
 
 Pooling. PointNet++ max-pools the grouped neighbours of each centre. Because ball query pads a
 short neighbourhood with copies of its first hit, a plain `max` over the fixed k axis already
 equals the max over the true, variable-size neighbourhood (and never sees a non-neighbour), so
 no mask and no segment op is needed: `jax.ops.segment_max` over the S * k rows would compute
-the same result through a scatter, which is the slow path on GPU (jax-notes §5).
+the same result through a scatter, which is the slow path on GPU.
 """
 
 import jax
 import jax.numpy as jnp
 from jax import lax
 
-# PointNet++ CUDA FPS never selects points this close to the origin (squared norm).
+# AG-Pose's / DPDN's CUDA FPS never selects points this close to the origin (squared norm).
 FPS_SKIP_SQ_NORM = 1e-3
 # Added to 3-NN distances before taking reciprocals, as the reference FP module does.
 INTERPOLATION_EPS = 1e-8

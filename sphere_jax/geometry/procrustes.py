@@ -2,7 +2,7 @@
 
 SpherePose solves the rotation at inference by "the Umeyama algorithm with RANSAC" over the
 anchor <-> NOCS pairs (paper Sec. 3.2); the candidate utility is NOCS / SPD
-`estimateSimilarityTransform` (reference/predecessors.md §1.9). There src = predicted NOCS
+`estimateSimilarityTransform` (docs/conventions.md#rotation-solve). There src = predicted NOCS
 O (M, 3) and dst = anchors A (M, 3), since A = R O_gt.
 
 Why a custom VJP: the backward of `jnp.linalg.svd` divides by s_i^2 - s_j^2, so the gradient of a
@@ -199,19 +199,24 @@ def umeyama(
   return _fit(src, dst, weights, with_scale)[0]
 
 
-def inlier_threshold_auto(src: jax.Array) -> jax.Array:
+def inlier_threshold_auto(src: jax.Array, valid: jax.Array | None = None) -> jax.Array:
   """NOCS `estimateSimilarityTransform` threshold: source diameter / 10, in source units.
 
   The diameter is 2 x the largest distance to the centroid (of all points, outliers included).
 
   Args:
     src: (N, 3) source points.
+    valid: optional (N,) bool: only these points count (RANSAC passes the finite pairs; the
+      others must hold finite placeholders). No valid point gives a threshold of 0.
 
   Returns:
     () threshold.
   """
-  src_c = src - jnp.mean(src, axis=0)
-  return 2.0 * jnp.sqrt(jnp.max(jnp.sum(src_c * src_c, axis=-1))) / 10.0
+  if valid is None:
+    valid = jnp.ones(src.shape[:1], bool)
+  w = valid.astype(src.dtype)
+  src_c = src - (w @ src) / jnp.maximum(jnp.sum(w), 1.0)
+  return 2.0 * jnp.sqrt(jnp.max(jnp.where(valid, jnp.sum(src_c * src_c, axis=-1), 0.0))) / 10.0
 
 
 def ransac_umeyama(
@@ -236,8 +241,16 @@ def ransac_umeyama(
 
   Degenerate samples (duplicate or collinear points, src or dst without spread) are marked
   invalid and lose to every valid hypothesis. If no hypothesis has any inlier, the result is the
-  plain Umeyama fit on all pairs and `inliers` is all False. Never NaN. Deterministic for a key;
+  plain Umeyama fit on all finite pairs and `inliers` is all False. Deterministic for a key;
   jit-able and vmap-able (vmap the key too).
+
+  Non-finite pairs (NaN or inf in src or dst) never take part: they are never sampled (samples
+  are drawn among the finite pairs only, so with all pairs finite the draws are those of plain
+  uniform sampling), never inliers, and have zero weight in the threshold and the refit. So the
+  result equals that of the finite pairs alone up to the random draws, and is never NaN. If no
+  pair is finite the result is the identity, scale 1, translation 0, no inliers. Gradient safe:
+  non-finite entries are replaced by 0 before any arithmetic (the first `where` of the
+  double-where pattern), so no NaN reaches the result or flows back; their cotangent is 0.
 
   Args:
     key: PRNG key.
@@ -259,24 +272,33 @@ def ransac_umeyama(
     raise ValueError(f"ransac_umeyama: sample_size must be an int >= 3, got {sample_size}")
   dtype = jnp.result_type(src.dtype, dst.dtype, jnp.float32)
   src, dst = src.astype(dtype), dst.astype(dtype)
+  finite = jnp.all(jnp.isfinite(src), axis=-1) & jnp.all(jnp.isfinite(dst), axis=-1)  # (N,)
+  src = jnp.where(finite[:, None], src, 0.0)
+  dst = jnp.where(finite[:, None], dst, 0.0)
 
-  idx = jax.random.randint(key, (num_hypotheses, sample_size), 0, src.shape[0])
+  # Uniform draws among the finite pairs: the k-th finite pair is order[k] (a stable sort keeps
+  # their order). All finite: order = arange(N), the draws of randint(0, N) itself.
+  order = jnp.argsort(~finite, stable=True)
+  num_finite = jnp.sum(finite)
+  draws = jax.random.randint(key, (num_hypotheses, sample_size), 0, jnp.maximum(num_finite, 1))
+  idx = order[draws]
   hyp, valid = jax.vmap(lambda i: _fit(src[i], dst[i], None, with_scale))(idx)
+  valid = valid & (num_finite > 0)
 
   if inlier_threshold is None:
-    threshold = inlier_threshold_auto(src)
+    threshold = inlier_threshold_auto(src, finite)
   else:
     threshold = jnp.asarray(inlier_threshold, dtype)
   pred = hyp.scale[:, None, None] * jnp.einsum("hij,nj->hni", hyp.rotation, src)
   diff = dst[None] - (pred + hyp.translation[:, None, :])  # (H, N, 3)
   # Squared comparison: same test as NOCS's norm < s * T (both sides >= 0), no sqrt.
   pass_sq = (hyp.scale * threshold) ** 2
-  inliers = (jnp.sum(diff * diff, axis=-1) < pass_sq[:, None]) & valid[:, None]
+  inliers = (jnp.sum(diff * diff, axis=-1) < pass_sq[:, None]) & valid[:, None] & finite[None]
   counts = jnp.where(valid, jnp.sum(inliers, axis=-1), -1)
   best = jnp.argmax(counts)  # first maximum: ties go to the lowest hypothesis index
   found = counts[best] > 0
   best_inliers = inliers[best] & found
 
-  weights = jnp.where(found, best_inliers, True).astype(dtype)
+  weights = jnp.where(found, best_inliers, finite).astype(dtype)
   fit, _ = _fit(src, dst, weights, with_scale)
   return RansacResult(fit.scale, fit.rotation, fit.translation, best_inliers)

@@ -2,7 +2,7 @@
 
 SpherePose (paper Sec. 3.2, following VI-Net) gives each grid cell the feature of the point
 with the largest radius ||p|| among the points that fall in it, and zeros to empty cells.
-VI-Net's CUDA kernel (predecessors.md 1.6) fixes the details we follow:
+VI-Net's CUDA kernel (docs/conventions.md#spherical-projection) fixes the details we follow:
 
   * only points with radius <= max_radius (0.6 in normalised units) take part;
   * every cell starts at radius 0 with zero features, and a point replaces the cell's entry

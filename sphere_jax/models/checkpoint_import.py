@@ -1,200 +1,34 @@
-"""Torch-free import of DINOv2 checkpoints into the layout of `sphere_jax.models.dinov2.DinoV2`.
+"""Import of DINOv2 checkpoints into the layout of `sphere_jax.models.dinov2.DinoV2`.
 
 Two sources hold the same ViT weights under different names:
 
 * the torch-hub checkpoint `dinov2_vits14_pretrain.pth`, a plain state dict written by
-  `torch.save` (a zip holding `<name>/data.pkl` and one raw file `<name>/data/<key>` per storage),
-  with the official facebookresearch/dinov2 names (`blocks.3.attn.qkv.weight`, ...);
+  `torch.save`, with the official facebookresearch/dinov2 names (`blocks.3.attn.qkv.weight`,
+  ...), read without torch by `sphere_jax.data.formats.torch_checkpoint`;
 * the Hugging Face `facebook/dinov2-small` `model.safetensors`, with `Dinov2Model` names
   (`encoder.layer.3.attention.attention.query.weight`, ...; transformers' own
   convert_dinov2_to_hf.py defines the renaming, including the split of `qkv` into query, key,
   value in that order). transformers >= 5 renames the attention layers to `attention.q_proj` etc.
   at load time; both spellings are accepted.
 
-The .pth reader never imports torch and never runs pickled code: a restricted `pickle.Unpickler`
-resolves only the torch rebuild functions and storage types that a dense-tensor state dict needs
-(plus `collections.OrderedDict`) and maps each storage to NumPy from its raw bytes, honouring dtype,
-size, stride and storage offset. Anything else is refused with an error naming the file.
-
-All errors name the file and the offending key. Conversion to our layout: Linear weights
-(out, in) -> kernels (in, out); the patch Conv2d weight (D, 3, p, p) -> (p, p, 3, D); LayerNorm
-weight -> scale.
+This module renames both to our parameter paths and checks every key. All errors are
+`CheckpointError`s (re-exported here with `read_torch_state_dict`) naming the file and the
+offending key. Conversion to our layout: Linear weights (out, in) -> kernels (in, out); the patch
+Conv2d weight (D, 3, p, p) -> (p, p, 3, D); LayerNorm weight -> scale.
 """
 
 import collections
 import os
-import pickle
 import re
 import zipfile
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 
 import numpy as np
 
+from sphere_jax.data.formats.torch_checkpoint import CheckpointError, read_torch_state_dict
+
 # Our parameter path -> array, with blocks under integer keys as `nnx.List` stores them.
 type FlatParams = dict[tuple[str | int, ...], np.ndarray]
-
-_TORCH_STORAGE_DTYPES = {
-  "FloatStorage": np.dtype(np.float32),
-  "DoubleStorage": np.dtype(np.float64),
-  "HalfStorage": np.dtype(np.float16),
-  "BFloat16Storage": None,  # ml_dtypes.bfloat16, resolved lazily
-  "LongStorage": np.dtype(np.int64),
-  "IntStorage": np.dtype(np.int32),
-  "ShortStorage": np.dtype(np.int16),
-  "CharStorage": np.dtype(np.int8),
-  "ByteStorage": np.dtype(np.uint8),
-  "BoolStorage": np.dtype(np.bool_),
-}
-# torch's legacy (pre-1.6) format opens with pickle.dump(0x1950A86A20F9469CFC6C, protocol=2).
-_LEGACY_TORCH_HEAD = b"\x80\x02\x8a\x0a" + (0x1950A86A20F9469CFC6C).to_bytes(10, "little")
-
-
-class CheckpointError(ValueError):
-  """A checkpoint file that cannot be read or does not fit the model; the message names why."""
-
-
-class _StorageType(collections.namedtuple("_StorageType", "name")):
-  """Stands in for `torch.FloatStorage` etc. inside the unpickler."""
-
-  @property
-  def dtype(self) -> np.dtype:
-    if self.name == "BFloat16Storage":
-      import ml_dtypes  # a JAX dependency; only needed for bfloat16 checkpoints
-
-      return np.dtype(ml_dtypes.bfloat16)
-    return _TORCH_STORAGE_DTYPES[self.name]
-
-
-def _rebuild_tensor_v2(storage, storage_offset, size, stride, requires_grad, backward_hooks, *_):
-  """NumPy twin of torch._utils._rebuild_tensor_v2: a strided view into a storage, copied."""
-  del requires_grad, backward_hooks
-  size, stride = tuple(int(s) for s in size), tuple(int(s) for s in stride)
-  if len(size) != len(stride) or storage_offset < 0 or any(s < 0 for s in stride):
-    raise pickle.UnpicklingError(f"bad tensor geometry size={size} stride={stride}")
-  if 0 not in size:
-    last = storage_offset + sum((n - 1) * s for n, s in zip(size, stride))
-    if last >= storage.size:
-      raise pickle.UnpicklingError(
-        f"tensor size={size} stride={stride} offset={storage_offset} runs past its storage of "
-        f"{storage.size} elements"
-      )
-    item = storage.itemsize
-    view = np.lib.stride_tricks.as_strided(
-      storage[storage_offset:], shape=size, strides=tuple(s * item for s in stride)
-    )
-    return np.array(view, order="C")
-  return np.zeros(size, storage.dtype)
-
-
-def _rebuild_parameter(data, requires_grad, backward_hooks, *_):
-  del requires_grad, backward_hooks
-  return data
-
-
-class _RestrictedUnpickler(pickle.Unpickler):
-  """Unpickles a torch state dict, resolving only the globals a dense-tensor dict needs."""
-
-  _ALLOWED: Mapping[tuple[str, str], Callable] = {
-    ("collections", "OrderedDict"): collections.OrderedDict,
-    ("torch._utils", "_rebuild_tensor_v2"): _rebuild_tensor_v2,
-    ("torch._utils", "_rebuild_parameter"): _rebuild_parameter,
-  }
-
-  def __init__(self, file, load_storage: Callable[[_StorageType, str, int], np.ndarray]):
-    super().__init__(file)
-    self._load_storage = load_storage
-
-  def find_class(self, module: str, name: str):
-    if (module, name) in self._ALLOWED:
-      return self._ALLOWED[(module, name)]
-    if module == "torch" and name in _TORCH_STORAGE_DTYPES:
-      return _StorageType(name)
-    raise pickle.UnpicklingError(
-      f"refusing global '{module}.{name}': only plain dense tensors in a (Ordered)dict are allowed"
-    )
-
-  def persistent_load(self, pid):
-    if not (isinstance(pid, tuple) and len(pid) == 5 and pid[0] == "storage"):
-      raise pickle.UnpicklingError(f"unsupported persistent id {pid!r}")
-    _, storage_type, key, _location, numel = pid
-    if not isinstance(storage_type, _StorageType):
-      raise pickle.UnpicklingError(f"unsupported storage type {storage_type!r}")
-    return self._load_storage(storage_type, str(key), int(numel))
-
-
-def read_torch_state_dict(path: str | os.PathLike) -> dict[str, np.ndarray]:
-  """Reads a `torch.save`d state dict (zip format) into NumPy arrays, without torch.
-
-  Args:
-    path: the .pth file.
-
-  Returns:
-    {key: array} in the file's order, each array a C-contiguous copy with the tensor's dtype
-    (bfloat16 as `ml_dtypes.bfloat16`).
-
-  Raises:
-    CheckpointError: naming the file, for a legacy (pre-zip) or corrupt file, a disallowed
-      pickled global, or a top level that is not a flat dict of tensors.
-  """
-  path = os.fspath(path)
-  try:
-    if not zipfile.is_zipfile(path):
-      with open(path, "rb") as f:
-        head = f.read(len(_LEGACY_TORCH_HEAD))
-      if head == _LEGACY_TORCH_HEAD:
-        raise CheckpointError(
-          f"{path}: legacy (pre-zip) torch serialization is not supported; re-save it with "
-          "torch.save(state_dict, path) from torch >= 1.6"
-        )
-      raise CheckpointError(f"{path}: not a torch.save zip archive")
-    with zipfile.ZipFile(path) as archive:
-      return _read_archive(archive, path)
-  except CheckpointError:
-    raise
-  except zipfile.BadZipFile as e:
-    raise CheckpointError(f"{path}: corrupt zip archive ({e})") from e
-  except (pickle.UnpicklingError, EOFError, AttributeError, TypeError, ValueError) as e:
-    raise CheckpointError(f"{path}: {e}") from e
-
-
-def _read_archive(archive: zipfile.ZipFile, path: str) -> dict[str, np.ndarray]:
-  pickles = [n for n in archive.namelist() if re.fullmatch(r"[^/]+/data\.pkl", n)]
-  if len(pickles) != 1:
-    raise CheckpointError(f"{path}: expected one '<name>/data.pkl' record, found {pickles}")
-  prefix = pickles[0][: -len("data.pkl")]
-  byteorder = "little"
-  if f"{prefix}byteorder" in archive.namelist():
-    byteorder = archive.read(f"{prefix}byteorder").decode().strip()
-  storages: dict[str, np.ndarray] = {}
-
-  def load_storage(storage_type: _StorageType, key: str, numel: int) -> np.ndarray:
-    if key not in storages:
-      record = f"{prefix}data/{key}"
-      try:
-        raw = archive.read(record)
-      except KeyError:
-        raise pickle.UnpicklingError(f"storage record '{record}' is missing") from None
-      dtype = storage_type.dtype
-      if len(raw) != numel * dtype.itemsize:
-        raise pickle.UnpicklingError(
-          f"storage record '{record}' holds {len(raw)} bytes, expected {numel} x "
-          f"{dtype.itemsize} ({storage_type.name})"
-        )
-      array = np.frombuffer(raw, dtype.newbyteorder("<" if byteorder == "little" else ">"))
-      storages[key] = array.astype(dtype, copy=False)
-    return storages[key]
-
-  with archive.open(pickles[0]) as f:
-    obj = _RestrictedUnpickler(f, load_storage).load()
-  if not isinstance(obj, dict):
-    raise CheckpointError(f"{path}: top level is {type(obj).__name__}, expected a state dict")
-  for key, value in obj.items():
-    if not isinstance(value, np.ndarray):
-      raise CheckpointError(
-        f"{path}: entry '{key}' is a {type(value).__name__}, expected a tensor (is this a "
-        "training checkpoint? pass the plain state dict, e.g. the torch-hub *_pretrain.pth)"
-      )
-  return dict(obj)
 
 
 # --- official names <-> our layout ---------------------------------------------------------------

@@ -3,8 +3,8 @@
 The torch-hub `dinov2_vits14` is `vit_small(patch_size=14, img_size=518, init_values=1.0,
 block_chunks=0)`: 384 wide, 12 blocks of 6 heads, LayerScale, no register tokens, 22,056,576
 parameters. SpherePose (like AG-Pose) reads `forward_features(x)['x_prenorm'][:, 1:]`: the patch
-tokens after the last block and BEFORE the final LayerNorm (DESIGN.md §2). So `norm` exists (it is
-in the checkpoint and the parameter count) but is never applied.
+tokens after the last block and BEFORE the final LayerNorm (AG-Pose `model/Net.py`). So `norm`
+exists (it is in the checkpoint and the parameter count) but is never applied.
 
 Frozen: the output goes through `jax.lax.stop_gradient`, so no gradient reaches these parameters.
 That alone does not keep an optimizer's weight decay or moment updates off them: training must

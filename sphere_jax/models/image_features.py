@@ -1,15 +1,18 @@
-"""The image-feature path: crop -> backbone tokens -> one feature per point (DESIGN.md §2).
+"""The image-feature path: crop -> backbone tokens -> one feature per point.
 
-Following AG-Pose (predecessors.md §1.3): the 224 x 224 crop is ImageNet-normalised, the backbone
-gives a coarse token map (DINOv2 ViT-S/14: 16 x 16 x 384 `x_prenorm` tokens), the map is
-bilinearly upsampled to the crop (torch F.interpolate, align_corners=False) and gathered at each
-point's remapped pixel. `point_image_features` computes that gather directly from the 4 tokens
-around each pixel: the same numbers without materialising a 224 x 224 x 384 map.
+Following AG-Pose (`model/Net.py`, `provider/nocs_dataset.py`): the 224 x 224 crop is
+ImageNet-normalised, the backbone gives a coarse token map (DINOv2 ViT-S/14: 16 x 16 x 384
+`x_prenorm` tokens), the map is bilinearly upsampled to the crop (torch F.interpolate,
+align_corners=False) and gathered at each point's remapped pixel. `point_image_features`
+computes that gather directly from the 4 tokens around each pixel: the same numbers without
+materialising a 224 x 224 x 384 map.
 
 Backbones (config `model.image_features`): 'dinov2' (frozen, `dinov2.DinoV2` under the attribute
 `dinov2`), 'resnet18' (trainable, the paper's ablation) and 'none'. Each backbone module maps
 uint8 crops (B, S, S, 3) to tokens (B, h, w, D).
 """
+
+import os
 
 import jax
 import jax.numpy as jnp
@@ -21,6 +24,8 @@ from sphere_jax.models import dinov2, resnet
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 BACKBONES = ("dinov2", "resnet18", "none")
+# Backbones added by research forks (`register_image_backbone`): name -> build function.
+_REGISTERED: dict = {}
 
 # The optimizer's parameter filter: everything except the frozen DINOv2. stop_gradient already
 # zeroes its gradients, but Adam/weight decay must not touch those weights at all.
@@ -113,6 +118,70 @@ class ResNet18Backbone(nnx.Module):
     return self.resnet(normalize_image(images))
 
 
+class PretrainedWeightsError(ValueError):
+  """A config would train with random DINOv2 weights without saying so."""
+
+
+OFFICIAL_DINOV2_FILES = (
+  "dinov2_vits14_pretrain.pth (the official DINOv2 torch-hub release, "
+  "https://dl.fbaipublicfiles.com/dinov2/dinov2_vits14/dinov2_vits14_pretrain.pth)",
+  "model.safetensors of Hugging Face facebook/dinov2-small",
+)
+
+
+def require_pretrained(config: ml_collections.ConfigDict) -> None:
+  """Refuses a training config that would use a randomly initialised DINOv2.
+
+  The paper's image features are the frozen *pretrained* DINOv2 (§3.1, §4.1); a ViT left at its
+  random initialisation trains without error and silently gives another method. Training
+  calls this before anything else (data preparation included).
+
+  Raises:
+    PretrainedWeightsError: `model.image_features` is 'dinov2', `model.dinov2.checkpoint` is
+      empty and `model.dinov2.allow_random` is not set; the message names the flag and the two
+      official files it takes.
+    FileNotFoundError: the checkpoint path does not exist.
+  """
+  m = config.model
+  if m.image_features != "dinov2":
+    return
+  path = m.dinov2.checkpoint
+  if path:
+    if not os.path.isfile(path):
+      raise FileNotFoundError(f"--config.model.dinov2.checkpoint={path!r}: no such file")
+    return
+  if m.dinov2.get("allow_random", False):
+    return
+  raise PretrainedWeightsError(
+    "model.image_features='dinov2' needs the pretrained weights: pass "
+    "--config.model.dinov2.checkpoint=PATH to one of "
+    + " or ".join(OFFICIAL_DINOV2_FILES)
+    + ". To train with random ViT weights on purpose (tests, benchmarks), set "
+    "--config.model.dinov2.allow_random=True."
+  )
+
+
+def register_image_backbone(name: str):
+  """Decorator: makes `build(model_cfg, *, rngs) -> (module, D)` the `model.image_features = name`.
+
+  The module maps uint8 crops (B, S, S, 3) to tokens (B, h, w, D), as the built-in ones; its
+  parameters are trained unless its attribute path contains 'dinov2' (`TRAINABLE`).
+  """
+
+  def decorate(build):
+    if name in BACKBONES or name in _REGISTERED:
+      raise ValueError(f"image_features: a backbone named {name!r} already exists")
+    _REGISTERED[name] = build
+    return build
+
+  return decorate
+
+
+def backbone_names() -> tuple[str, ...]:
+  """The built-in backbone names, then the registered ones."""
+  return BACKBONES + tuple(_REGISTERED)
+
+
 def build_image_backbone(
   name: str, model_cfg: ml_collections.ConfigDict, *, rngs: nnx.Rngs
 ) -> tuple[nnx.Module | None, int]:
@@ -121,7 +190,8 @@ def build_image_backbone(
   Args:
     name: 'dinov2' | 'resnet18' | 'none'.
     model_cfg: the `model` config (reads `dtype` and `dinov2.{checkpoint, depth, embed_dim,
-      num_heads}`). An empty `dinov2.checkpoint` means random init (tests, synthetic data).
+      num_heads}`). An empty `dinov2.checkpoint` means random init (training refuses that
+      unless `dinov2.allow_random`: `require_pretrained`).
     rngs: initialisation.
 
   Returns:
@@ -150,4 +220,6 @@ def build_image_backbone(
     return ResNet18Backbone(dtype=dtype, rngs=rngs), resnet.OUT_CHANNELS
   if name == "none":
     return None, 0
-  raise ValueError(f"unknown model.image_features {name!r}; choose one of {BACKBONES}")
+  if name in _REGISTERED:
+    return _REGISTERED[name](model_cfg, rngs=rngs)
+  raise ValueError(f"unknown model.image_features {name!r}; choose one of {backbone_names()}")

@@ -1,6 +1,7 @@
 """PointNet++ MSG (VI-Net's `PointNet2MSG`) and ColorPointNet++, in Flax NNX.
 
-The layer table is DESIGN §2 / predecessors §1.4: four multi-scale set-abstraction (SA) levels
+The layer table is VI-Net's (`model/module.py`, `lib/pointnet2/pointnet2_modules.py` in
+JiehongLin/VI-Net): four multi-scale set-abstraction (SA) levels
 and four feature-propagation (FP) levels, every layer a 1x1 convolution without bias (here a
 bias-free Dense on the channel axis) + BatchNorm + ReLU, max-pooled over each neighbourhood.
 
@@ -155,8 +156,10 @@ class PointNet2MSG(nnx.Module):
       nsamples: neighbours per scale, shared by all levels.
       sa_mlps: MLP widths per SA level (the same for each scale).
       fp_mlps: MLP widths per FP level, FP1 (to the input points) first.
-      fps_skip_sq_norm: FPS never picks points with squared norm <= this (the CUDA kernel's
-        1e-3, in the units of `xyz`); None disables it. See `pointops.farthest_point_sample`.
+      fps_skip_sq_norm: FPS never picks points with squared norm <= this (AG-Pose's / DPDN's
+        kernel: 1e-3, in the units of `xyz`); None disables it (VI-Net's kernel). ColorPointNet++
+        keeps it, the t/s net does not (`config.model.*.fps_skip_origin`); see
+        `pointops.farthest_point_sample`.
       rngs: parameter initialisation.
     """
     levels = len(npoints)

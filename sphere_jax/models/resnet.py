@@ -1,4 +1,4 @@
-"""A trainable ResNet18 trunk: the paper's "ResNet18" image-feature ablation (Table feat_detail).
+"""A trainable ResNet18 trunk: the paper's "ResNet18" image-feature ablation.
 
 The paper replaces frozen DINOv2 with an end-to-end trained ResNet18 and reports 4.4 points lower
 5°2cm. The reference's exact head is unknown, so this is the torchvision ResNet18 layout

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import ml_collections
 from flax import nnx
 
-from sphere_jax.geometry import grids, projection
+from sphere_jax.geometry import grids, pointops, ppf, projection
 from sphere_jax.models import image_features
 from sphere_jax.models.encoder import SphericalEncoder
 from sphere_jax.models.pointnet2 import PointNet2MSG
@@ -30,6 +30,7 @@ FROZEN = nnx.All(nnx.Param, nnx.PathContains("dinov2"))
 TRAINABLE = nnx.All(nnx.Param, nnx.Not(nnx.PathContains("dinov2")))
 
 _DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+POINT_BACKBONES = ("colorpointnet2", "pointnet2", "hp_ppf", "none")
 
 
 @functools.cache
@@ -82,14 +83,20 @@ class SpherePose(nnx.Module):
     in_dim += image_dim
 
     # Point backbone: ColorPointNet++ (RGB in, no xyz in any feature: SO(3)-invariant),
-    # PointNet++ (the ablation: relative xyz concatenated), or none.
-    if cfg.point_backbone not in ("colorpointnet2", "pointnet2", "none"):
+    # PointNet++ (the ablation: relative xyz concatenated), HP-PPF (the other ablation:
+    # SecondPose's parameter-free point-pair features, geometry/ppf.py), or none.
+    if cfg.point_backbone not in POINT_BACKBONES:
       raise ValueError(
-        f"config.model.point_backbone={cfg.point_backbone!r}: "
-        "choose one of colorpointnet2, pointnet2, none"
+        f"config.model.point_backbone={cfg.point_backbone!r}: choose one of {POINT_BACKBONES}"
       )
     point_backbone = None
-    if cfg.point_backbone != "none":
+    self.ppf = None
+    if cfg.point_backbone == "hp_ppf":
+      q = cfg.ppf
+      # (num_points, normal_neighbors, rings): static Python values, not module state.
+      self.ppf = (int(q.num_points), int(q.normal_neighbors), tuple(int(r) for r in q.rings))
+      in_dim += 4 * len(self.ppf[2])
+    elif cfg.point_backbone != "none":
       p = cfg.pointnet2
       point_backbone = PointNet2MSG(
         3,
@@ -99,6 +106,8 @@ class SpherePose(nnx.Module):
         nsamples=tuple(p.nsamples),
         sa_mlps=tuple(tuple(m) for m in p.sa_mlps),
         fp_mlps=tuple(tuple(m) for m in p.fp_mlps),
+        # AG-Pose / DPDN kernel: skip near-origin points (older configs lack the field).
+        fps_skip_sq_norm=pointops.FPS_SKIP_SQ_NORM if p.get("fps_skip_origin", True) else None,
         rngs=rngs,
       )
       in_dim += p.fp_mlps[0][-1]
@@ -165,6 +174,12 @@ class SpherePose(nnx.Module):
       feats.append(jnp.linalg.norm(points, axis=-1, keepdims=True))
     if self.point_backbone is not None:
       feats.append(self.point_backbone(points, rgb))
+    if self.ppf is not None:
+      num, neighbors, rings = self.ppf
+      hp_ppf = functools.partial(
+        ppf.hp_ppf, num_points=num, normal_neighbors=neighbors, rings=rings
+      )
+      feats.append(jax.vmap(hp_ppf)(points.astype(jnp.float32)).astype(points.dtype))
     return jax.nn.gelu(self.fuse(jnp.concatenate(feats, axis=-1)))
 
   @property
@@ -223,6 +238,7 @@ class PoseModel(nnx.Module):
       sa_mlps=tuple(tuple(m) for m in t.sa_mlps),
       fp_mlps=tuple(tuple(m) for m in t.fp_mlps),
       head_mlp=tuple(t.head_mlp),
+      fps_skip_origin=bool(t.get("fps_skip_origin", False)),
       rngs=rngs,
     )
 

@@ -1,20 +1,27 @@
-"""Parameter table of a config's model, per component, against the paper's Table fps.
+"""Parameter table of a config's model, per component, against the paper's parameter/speed table.
 
-  python -m sphere_jax.models.summary                       # the paper config, L = 2, 4, 6, 8
+  python -m sphere_jax.models.summary                       # configs/real275.py, L = 2, 4, 6, 8
   python -m sphere_jax.models.summary --config configs/synthetic.py --layers 2
 
 Models are built abstractly (`nnx.eval_shape`), so this allocates and initialises nothing.
+The paper's totals grow by 0.4 M per two encoder layers, as ours do (198,272 per layer at
+C = 128), so the constant ~0.065 M by which ours fall short lies outside the encoder: in the
+heads the paper does not size (docs/fidelity.md, "Parameter totals").
 """
 
 import argparse
+import os
 
 from flax import nnx
 
-from sphere_jax.config import default_config, load_config_file
+from sphere_jax.config import load_config_file
 from sphere_jax.models.spherepose import FROZEN, PoseModel, count_params
 
-# The paper's Table fps: total parameters (M) by encoder depth.
+# The paper's parameter/speed table: total parameters (M) by encoder depth.
 PAPER_TOTAL_M = {2: 25.7, 4: 26.1, 6: 26.5, 8: 26.9}
+PAPER_CONFIG = os.path.join(
+  os.path.dirname(os.path.abspath(__file__)), "..", "..", "configs", "real275.py"
+)
 
 
 def component_counts(model: PoseModel) -> dict[str, int]:
@@ -38,10 +45,12 @@ def component_counts(model: PoseModel) -> dict[str, int]:
 
 def main(argv=None) -> None:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-  parser.add_argument("--config", default=None, help="config file (default: the paper's)")
+  parser.add_argument(
+    "--config", default=None, help="config file (default: configs/real275.py, the paper's)"
+  )
   parser.add_argument("--layers", default="2,4,6,8", help="encoder depths L to tabulate")
   args = parser.parse_args(argv)
-  config = default_config() if args.config is None else load_config_file(args.config)
+  config = load_config_file(PAPER_CONFIG if args.config is None else args.config)
   rows = []
   for layers in (int(x) for x in args.layers.split(",")):
     cfg = config.model.copy_and_resolve_references()

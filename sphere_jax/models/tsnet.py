@@ -1,4 +1,4 @@
-"""VI-Net's translation/size network (predecessors §2, VI-Net `model/PN2.py`), in Flax NNX.
+"""VI-Net's translation/size network (JiehongLin/VI-Net `model/PN2.py`), in Flax NNX.
 
 A PointNet++ MSG backbone (xyz for grouping, per-point features [xyz, rgb], use_xyz=True) on
 points centred at their centroid, in metres, and two per-point heads:
@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from sphere_jax.geometry import pointops
 from sphere_jax.models.pointnet2 import PointNet2MSG
 
 # PyTorch Conv1d/Linear default: kaiming_uniform(a=sqrt(5)) == U(+-1/sqrt(fan_in)).
@@ -101,6 +102,7 @@ class TSNet(nnx.Module):
     sa_mlps: Sequence[Sequence[int]] = ((16, 16, 32), (32, 32, 64), (64, 64, 128), (128, 128, 256)),
     fp_mlps: Sequence[Sequence[int]] = ((256, 256), (256, 256), (256, 256), (512, 512)),
     head_mlp: Sequence[int] = (256, 128),
+    fps_skip_origin: bool = False,
     rngs: nnx.Rngs,
   ):
     """Builds the network.
@@ -113,6 +115,9 @@ class TSNet(nnx.Module):
         are VI-Net's.
       head_mlp: the two hidden widths of both heads (VI-Net: 256, 128). They run on every
         point, so at a small backbone they cost more than the backbone does.
+      fps_skip_origin: FPS skips points within sqrt(1e-3) m of the centroid, as AG-Pose's and
+        DPDN's kernel. Off by default: VI-Net's kernel, which this network comes from, has the
+        skip commented out (lib/pointnet2/_ext_src/src/sampling_gpu.cu).
       rngs: parameter initialisation and dropout streams.
     """
     if num_classes < 1:
@@ -126,6 +131,7 @@ class TSNet(nnx.Module):
       nsamples=nsamples,
       sa_mlps=sa_mlps,
       fp_mlps=fp_mlps,
+      fps_skip_sq_norm=pointops.FPS_SKIP_SQ_NORM if fps_skip_origin else None,
       rngs=rngs,
     )
     width = self.backbone.out_features

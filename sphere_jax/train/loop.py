@@ -1,16 +1,22 @@
 """The canonical training loop: mesh, data, model, checkpoints, then the steps.
 
 `train(config, workdir)` is all `train.py` calls. Sections, in order:
-  1. Set up: multi-host join, the ('data',) mesh, the workdir and its resolved config.
+  1. Set up: multi-host join, the ('data',) mesh.
   2. Input pipeline: this process's shard of the (mixed, augmented) training stream.
   3. Model, optimizer and train state, replicated over the mesh.
-  4. Checkpoints: resume (state + data iterator) if asked and present.
+  4. Checkpoints: resume (state + data iterator) if asked and present. Only then is anything
+     written into the workdir (config.json, metrics.jsonl): a resume that fails (another
+     config's model, every checkpoint damaged) leaves the workdir as it found it.
   5. The loop: jitted steps, logging (tqdm, metrics.jsonl, curves.png), periodic async saves,
      and the non-finite guard (the run stops at the first bad step, naming it and the loss
      term; checkpoints on disk all predate it).
+
+Steps are counted as metrics.jsonl counts them: "step N" is the state after N updates, so the
+N-th batch is step N everywhere (the log, the checkpoints' names, the non-finite message).
+The first error is the one raised: a failure while closing (a final checkpoint, curves.png)
+after an error never replaces it.
 """
 
-import logging
 import os
 import time
 
@@ -20,6 +26,7 @@ import numpy as np
 from tqdm import tqdm
 
 from sphere_jax.data import datasets
+from sphere_jax.models import image_features
 from sphere_jax.train import checkpoint as ckpt_lib
 from sphere_jax.train import parallel
 from sphere_jax.train import state as state_lib
@@ -28,7 +35,10 @@ from sphere_jax.train.metrics_log import MetricsLog
 
 
 class NonFiniteLossError(RuntimeError):
-  """Raised when a step produced a non-finite loss or gradient."""
+  """Raised when a step produced a non-finite loss or gradient.
+
+  `step` counts as metrics.jsonl does: the update of the step-th batch (1-based) was the bad one.
+  """
 
   def __init__(self, step: int, terms: list[str], checkpoint_step: int | None):
     self.step, self.terms, self.checkpoint_step = step, terms, checkpoint_step
@@ -37,8 +47,11 @@ class NonFiniteLossError(RuntimeError):
       if checkpoint_step is not None
       else "no checkpoint had been written yet"
     )
+    what = "gradient" if terms == ["gradient"] else f"{' and '.join(terms)} loss"
     super().__init__(
-      f"non-finite {' and '.join(terms)} loss at step {step}; training stopped, {kept}"
+      f"non-finite {what} at step {step} (the update of batch {step}, counted as in "
+      f"metrics.jsonl); training stopped, the parameters are those of step {step - 1} and "
+      f"{kept}"
     )
 
 
@@ -47,6 +60,7 @@ def train(
   workdir: str,
   *,
   resume: bool = False,
+  step: int | None = None,
   stop_after: int | None = None,
   progress: bool = True,
 ) -> state_lib.TrainState:
@@ -55,17 +69,17 @@ def train(
   Args:
     config: the resolved config (`sphere_jax.config.default_config()` and overrides).
     workdir: checkpoints, metrics.jsonl, curves.png and config.json go here.
-    resume: continue from the latest checkpoint in `workdir` (state and data iterator).
+    resume: continue from the latest intact checkpoint in `workdir` (state and data iterator).
+    step: resume from this checkpoint step instead (CheckpointError if it does not read).
     stop_after: stop after this many steps of this invocation (tests: simulated crashes).
     progress: show the tqdm bar.
   """
   ######## 1. Set up ########
+  image_features.require_pretrained(config)  # before any work: never silently random DINOv2
   parallel.maybe_initialize_distributed()
   mesh = parallel.make_mesh()
   is_lead = jax.process_index() == 0
   local_batch = parallel.check_batch_size(config.train.batch_size, mesh)
-  if is_lead:
-    ckpt_lib.write_config(config, workdir)
   tc = config.train
 
   ######## 2. Input pipeline ########
@@ -78,41 +92,59 @@ def train(
     )
   )
 
-  ######## 3. Model, optimizer, state ########
-  model = state_lib.build_model(config)
-  model_def, state, optimizer = state_lib.create_train_state(config, model)
-  del model
-  state = parallel.replicate(state, mesh)
-  train_step = step_lib.make_train_step(model_def, optimizer, config)
+  checkpointer = None
+  try:
+    ######## 3. Model, optimizer, state ########
+    model = state_lib.build_model(config)
+    model_def, state, optimizer = state_lib.create_train_state(config, model)
+    del model
+    state = parallel.replicate(state, mesh)
+    train_step = step_lib.make_train_step(model_def, optimizer, config)
 
-  ######## 4. Checkpoints ########
-  checkpointer = ckpt_lib.Checkpointer(
-    os.path.join(workdir, "checkpoints"), every=tc.checkpoint_every, keep=tc.keep_checkpoints
-  )
-  start = 0
-  if resume and checkpointer.latest_step() is not None:
-    abstract = ckpt_lib.abstract_like(state, parallel.replicated(mesh))
-    state = checkpointer.restore(abstract, data_iter)
-    start = int(state.step)
-    logging.info("resumed from step %d", start)
-  log = MetricsLog(workdir, resume_step=start if resume else None, enabled=is_lead)
+    ######## 4. Checkpoints ########
+    checkpoints = os.path.join(workdir, "checkpoints")
+    resuming = resume and os.path.isdir(checkpoints)
+    # A resume opens the manager read-only (no directory created) until the restore succeeded.
+    checkpointer = _checkpointer(checkpoints, tc, read_only=resuming)
+    start = 0
+    if resuming and (step is not None or checkpointer.latest_step() is not None):
+      abstract = ckpt_lib.abstract_like(state, parallel.replicated(mesh))
+      state = checkpointer.restore(abstract, data_iter, step=step)
+      start = int(state.step)
+      if is_lead:
+        print(f"resumed from {checkpoints}/{checkpointer.restored_step} (step {start})")
+    elif step is not None:
+      raise FileNotFoundError(f"--step {step}: no checkpoints in {checkpoints}")
+    if resuming:
+      checkpointer.close()
+      if is_lead and checkpointer.damaged_steps:
+        for path in ckpt_lib.set_aside(checkpoints, checkpointer.damaged_steps):
+          print(f"moved the damaged checkpoint to {path} (this run writes its step again)")
+      checkpointer = _checkpointer(checkpoints, tc, read_only=False)
+    if is_lead:
+      ckpt_lib.write_config(config, workdir)
+    log = MetricsLog(workdir, resume_step=start if resume else None, enabled=is_lead)
+  except BaseException:
+    _close_quietly(*(x for x in (checkpointer, data_iter) if x is not None))
+    raise
   schedule = state_lib.warmup_cosine_schedule(tc)
 
   ######## 5. Loop ########
   end = tc.num_steps if stop_after is None else min(tc.num_steps, start + stop_after)
   bar = tqdm(total=end, initial=start, disable=not (progress and is_lead), dynamic_ncols=True)
   window, window_start, t0 = [], start, time.perf_counter()
+  failed = False
   try:
-    for step in range(start, end):
+    for index in range(start, end):
       batch = parallel.shard_batch(next(data_iter), mesh)
       state, metrics = train_step(state, batch)
       window.append(metrics)
-      done = step + 1
+      done = index + 1
       if done % tc.log_every == 0 or done == end:
         _check_finite(state, checkpointer)
         means = {k: float(np.mean([m[k] for m in jax.device_get(window)])) for k in window[0]}
         rate = (done - window_start) / (time.perf_counter() - t0)
-        means.update(learning_rate=float(schedule(step)), steps_per_sec=rate)
+        means.update(learning_rate=float(schedule(index)), steps_per_sec=rate)
         log.write(done, means)
         bar.set_postfix(
           loss=f"{means['loss']:.4f}", lr=f"{means['learning_rate']:.2e}", steps_s=f"{rate:.2f}"
@@ -126,17 +158,58 @@ def train(
         _check_finite(state, checkpointer)
         checkpointer.save(done, state, data_iter)
       bar.update(1)
+  except BaseException:
+    failed = True
+    raise
   finally:
     bar.close()
-    checkpointer.close()
-    log.plot()
+    _finish(checkpointer, data_iter, log, failed)
   return state
 
 
+def _checkpointer(directory: str, tc, *, read_only: bool) -> ckpt_lib.Checkpointer:
+  return ckpt_lib.Checkpointer(
+    directory, every=tc.checkpoint_every, keep=tc.keep_checkpoints, read_only=read_only
+  )
+
+
+def _close_quietly(*things) -> None:
+  """Closes after an error: that error is the one to report, not a second one from here."""
+  for thing in things:
+    try:
+      thing.close()
+    except Exception:  # noqa: BLE001 (an earlier error is already propagating)
+      pass
+
+
+def _finish(checkpointer, data_iter, log: MetricsLog, failed: bool) -> None:
+  """Waits for the last checkpoint, closes the data workers, plots the curves.
+
+  After a failure every step is best-effort and silent (the original error propagates). After
+  success the checkpoint's error is raised (a lost final checkpoint must be seen); curves.png is
+  a convenience, so its failure is a one-line warning.
+  """
+  if failed:
+    _close_quietly(checkpointer, data_iter)
+    try:
+      log.plot()
+    except Exception:  # noqa: BLE001
+      pass
+    return
+  try:
+    checkpointer.close()
+  finally:
+    _close_quietly(data_iter)
+  try:
+    log.plot()
+  except OSError as e:
+    print(f"warning: could not write {log.plot_path}: {e}")
+
+
 def _check_finite(state: state_lib.TrainState, checkpointer: ckpt_lib.Checkpointer) -> None:
-  bad_step = int(state.first_bad_step)
+  bad_step = int(state.first_bad_step)  # state.step before the bad update: 0-based
   if bad_step >= 0:
     checkpointer.wait()
     raise NonFiniteLossError(
-      bad_step, step_lib.bad_terms_names(int(state.bad_terms)), checkpointer.latest_step()
+      bad_step + 1, step_lib.bad_terms_names(int(state.bad_terms)), checkpointer.latest_step()
     )

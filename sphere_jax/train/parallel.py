@@ -1,9 +1,10 @@
-"""Data parallelism: one ('data',) mesh over every device of every process (DESIGN §4).
+"""Data parallelism: one ('data',) mesh over every device of every process.
 
 The batch is sharded along its leading axis, parameters and optimizer state are replicated,
 and the train step is one global-view `jax.jit`: XLA inserts the gradient all-reduce, and the
 PointNet++ BatchNorm statistics are those of the global batch. Each process loads only its
-own slice of the batch and `shard_batch` assembles the global array from the local pieces.
+own slice of the batch and `shard_batch` assembles the global array from the local pieces
+(docs/architecture.md#parallelism).
 """
 
 import os

@@ -1,6 +1,6 @@
 """The train state, the optimizer and the learning-rate schedule.
 
-The NNX model is used functionally (jax-notes §2): `nnx.split` once into a static graphdef and
+The NNX model is used functionally: `nnx.split` once into a static graphdef and
 State pytrees, pure `jax.jit` over the pytrees, `nnx.merge` inside. The state is split by role:
 trainable parameters (optimised), frozen parameters (DINOv2: never updated, paper §3.1), and
 BatchNorm statistics. Dropout's RNG stream is not carried: every step reseeds it from
@@ -37,7 +37,8 @@ def warmup_cosine_schedule(cfg: ml_collections.ConfigDict) -> optax.Schedule:
   """VI-Net's WarmupCosineLR: base * warm(it) * 0.5 * (1 + cos(pi * it / T)).
 
   The cosine runs from iteration 0 (not from the end of the warm-up) and the warm-up factor
-  rises linearly from 0.001 to 1 over `warmup_steps` (predecessors.md §3.1).
+  rises linearly from 0.001 to 1 over `warmup_steps` (VI-Net `config/base.yaml`:
+  warmup_factor 0.001, warmup_iters 2000; gorilla-core's WarmupCosineLR).
   """
   total, warmup, base = cfg.num_steps, cfg.warmup_steps, cfg.learning_rate
 
@@ -50,8 +51,20 @@ def warmup_cosine_schedule(cfg: ml_collections.ConfigDict) -> optax.Schedule:
 
 
 def make_optimizer(cfg: ml_collections.ConfigDict) -> optax.GradientTransformation:
-  """Adam with the warm-up cosine schedule (paper appendix: Adam, lr 1e-3, cosine)."""
-  return optax.adam(warmup_cosine_schedule(cfg), b1=cfg.b1, b2=cfg.b2)
+  """torch.optim.Adam with the warm-up cosine schedule (paper appendix: Adam, lr 1e-3, cosine).
+
+  The paper leaves betas, eps and weight decay to the predecessor whose schedule it describes:
+  VI-Net `config/base.yaml` has betas (0.5, 0.999), eps 1e-6, weight_decay 0 (the config
+  defaults). torch adds eps to sqrt(v_hat), as optax does; torch's weight decay is the coupled
+  L2 form (wd * param added to the gradient before the moments), not AdamW's. Hand-built
+  configs without `eps` / `weight_decay` get optax's eps and no decay.
+  """
+  adam = optax.scale_by_adam(b1=cfg.b1, b2=cfg.b2, eps=cfg.get("eps", 1e-8))
+  steps = [adam, optax.scale_by_learning_rate(warmup_cosine_schedule(cfg))]
+  weight_decay = cfg.get("weight_decay", 0.0)
+  if weight_decay:
+    steps.insert(0, optax.add_decayed_weights(weight_decay))
+  return optax.chain(*steps)
 
 
 class ModelDef(NamedTuple):
@@ -85,9 +98,21 @@ def merge_model(model_def: ModelDef, params, frozen, batch_stats) -> PoseModel:
   return nnx.merge(model_def.graphdef, *states)
 
 
-def build_model(config: ml_collections.ConfigDict, seed: int | None = None) -> PoseModel:
+def build_model(
+  config: ml_collections.ConfigDict, seed: int | None = None, *, pretrained: bool = True
+) -> PoseModel:
+  """The config's model, freshly initialised.
+
+  pretrained=False skips reading `model.dinov2.checkpoint` (the ViT is randomly initialised):
+  for a model whose every weight, the frozen DINOv2 included, is then restored from a training
+  checkpoint, so a copied workdir needs no .pth (`TrainState.frozen` is checkpointed).
+  """
   seed = config.seed if seed is None else seed
-  return PoseModel(config.model, rngs=nnx.Rngs(params=seed, dropout=seed + 1))
+  model_cfg = config.model
+  if not pretrained and model_cfg.image_features == "dinov2" and model_cfg.dinov2.checkpoint:
+    model_cfg = model_cfg.copy_and_resolve_references()
+    model_cfg.dinov2.checkpoint = ""
+  return PoseModel(model_cfg, rngs=nnx.Rngs(params=seed, dropout=seed + 1))
 
 
 def create_train_state(config: ml_collections.ConfigDict, model: PoseModel):

@@ -4,12 +4,23 @@ Inputs per instance (a `Batch`): camera-frame points in metres, colours, crop pi
 ground-truth pose. Inside the step (paper §3, VI-Net mode 'r' and 'ts'):
 - rotation branch: p' = (p - t - dt) / ||s|| * ds with dt ~ U(+-0.02)^3 m and ds ~ U(0.8, 1.2),
   mimicking the t/s network's errors; target O_gt = R^T A for every anchor (paper eq. 7);
-  loss = the configured correspondence loss (default hyperbolic L2, eq. 8);
-- t/s branch: points centred at their centroid; L1 on (t - centroid) and on the metric size.
-Symmetric categories arrive with R already canonicalised by the data pipeline.
+  loss = the configured correspondence loss (default hyperbolic L2, the paper's Eq. 9);
+- t/s branch, VI-Net mode 'ts' (JiehongLin/VI-Net `provider/dataset.py` with
+  `utils/data_utils.py` `random_scale`): the points and the size label are scaled per object
+  axis by k ~ U(0.8, 1.2)^3 about t, p' = t + R diag(k) R^T (p - t), s' = s * k; then the
+  points are centred on their (scaled) centroid c, and both they and the label t - c are shifted
+  by one draw ~ U(+-0.02)^3 m; L1 on that translation label and on s' (`ts_inputs`). VI-Net draws
+  these in its data loader after the point jitter and the +-20 deg pose perturbation, which
+  happen here in the data workers first, so the order is VI-Net's. Because both networks share
+  one sample here, the per-axis scaling, which distorts the shape, reaches the t/s net only.
+Symmetric categories arrive with R already canonicalised by the data pipeline, so for them the
+t/s scaling axes are those of the canonical frame: an equally valid object frame of a
+y-symmetric object, in which the scaled size label stays the box of the scaled points (VI-Net
+scales along the frame of the annotation).
 """
 
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -34,6 +45,62 @@ def normalize_for_rotation(points, translation, size, dt=None, ds=None):
   return (points - (translation + dt)[:, None]) / scale[:, None, None] * ds[:, None, None]
 
 
+class TSInputs(NamedTuple):
+  """What the translation/size network trains on: its input points and its two labels."""
+
+  points: jax.Array  # (B, N, 3) metres, centred at the centroid, then shifted
+  translation: jax.Array  # (B, 3) object centre relative to the points' frame
+  size: jax.Array  # (B, 3) metric box dimensions
+
+
+def ts_inputs(points, rotation, translation, size, scale=None, shift=None) -> TSInputs:
+  """VI-Net mode 'ts' for given draws: per-axis object-frame scale, re-centring, shift.
+
+  Args:
+    points: (B, N, 3) camera-frame points, metres.
+    rotation: (B, 3, 3) object -> camera.
+    translation: (B, 3) object centre, metres.
+    size: (B, 3) metric box dimensions.
+    scale: (B, 3) per-object-axis factors k (None: 1).
+    shift: (B, 3) metres added to the centred points and to the label (None: 0).
+
+  Returns:
+    TSInputs(t + R diag(k) R^T (p - t) - c + shift, t - c + shift, size * k), c the mean of
+    the scaled points. Without scale and shift: the points centred at their centroid and the
+    centre relative to it (the test-time input, VI-Net `utils/solver.py` `test_func`).
+  """
+  hi = jax.lax.Precision.HIGHEST  # metres: TF32 matmuls would cost ~1 mm
+  if scale is not None:
+    local = jnp.einsum("bni,bij->bnj", points - translation[:, None], rotation, precision=hi)
+    points = (
+      jnp.einsum("bnj,bij->bni", local * scale[:, None], rotation, precision=hi)
+      + translation[:, None]
+    )
+    size = size * scale
+  centre = jnp.mean(points, axis=1)
+  points, translation = points - centre[:, None], translation - centre
+  if shift is not None:
+    points, translation = points + shift[:, None], translation + shift
+  return TSInputs(points, translation, size)
+
+
+def draw_ts_augmentation(key: jax.Array, batch_size: int, augment: ml_collections.ConfigDict):
+  """(scale (B, 3) ~ U(augment.ts_scale), shift (B, 3) ~ U(+-augment.ts_shift)); None if off.
+
+  Configs without the fields (older workdirs) get VI-Net's (0.8, 1.2) and 0.02 m.
+  """
+  low, high = (float(x) for x in augment.get("ts_scale", (0.8, 1.2)))
+  amount = float(augment.get("ts_shift", 0.02))
+  k_scale, k_shift = jax.random.split(key)
+  scale = None
+  if (low, high) != (1.0, 1.0):
+    scale = jax.random.uniform(k_scale, (batch_size, 3), minval=low, maxval=high)
+  shift = None
+  if amount > 0:
+    shift = jax.random.uniform(k_shift, (batch_size, 3), minval=-amount, maxval=amount)
+  return scale, shift
+
+
 def nocs_targets(anchors: jax.Array, rotation: jax.Array) -> jax.Array:
   """O_gt = R^T A per example: anchors (M, 3), rotation (B, 3, 3) -> (B, M, 3)."""
   return jnp.einsum("mi,bij->bmj", anchors, rotation)
@@ -54,10 +121,13 @@ def compute_losses(model, batch: Batch, key: jax.Array, config: ml_collections.C
   loss_fn = losses.get(config.loss.name)
   corr = jnp.mean(jax.vmap(loss_fn)(nocs, target))
 
-  centroid = jnp.mean(batch.points, axis=1)
-  t_pred, s_pred = model.ts(batch.points - centroid[:, None], batch.rgb, batch.category)
-  t_loss = jnp.mean(jnp.abs(t_pred - (batch.translation - centroid)))
-  s_loss = jnp.mean(jnp.abs(s_pred - batch.size))
+  # The t/s network's own augmentation (VI-Net mode 'ts'), from its own key: the rotation
+  # branch's draws above stay those of a config without it.
+  scale, shift = draw_ts_augmentation(jax.random.fold_in(key, 2), b, aug)
+  ts = ts_inputs(batch.points, batch.rotation, batch.translation, batch.size, scale, shift)
+  t_pred, s_pred = model.ts(ts.points, batch.rgb, batch.category)
+  t_loss = jnp.mean(jnp.abs(t_pred - ts.translation))
+  s_loss = jnp.mean(jnp.abs(s_pred - ts.size))
 
   terms = {"corr": corr, "t": t_loss, "s": s_loss}
   total = (

@@ -1,4 +1,4 @@
-"""Readers of HouseCat6D scene folders (predecessors.md §4.2; AG-Pose's loaders).
+"""Readers of HouseCat6D scene folders (docs/conventions.md#housecat6d; AG-Pose's loaders).
 
 Each scene folder holds rgb/NNNNNN.png (1096x852), depth/NNNNNN.png (uint16 mm),
 instance/NNNNNN.png (instance id in channel 2), labels/NNNNNN_label.pkl, a per-scene
@@ -12,12 +12,11 @@ NOCS readers.
 import glob
 import logging
 import os
-import pickle
 
 import numpy as np
 
 from sphere_jax import config
-from sphere_jax.data.formats import images
+from sphere_jax.data.formats import images, labels
 from sphere_jax.data.formats.nocs import NocsLabel, TestImage, valid_detections
 from sphere_jax.data.types import InstanceRecord
 
@@ -28,14 +27,14 @@ _KEYS = ("instance_ids", "class_ids", "bboxes", "rotations", "translations", "gt
 
 
 def read_intrinsics(path: str) -> np.ndarray:
-  """(4,) float32 (fx, fy, cx, cy) from a scene's 3x3 intrinsics.txt."""
+  """(4,) float32 (fx, fy, cx, cy) from a scene's 3x3 intrinsics.txt; finite, fx, fy > 0."""
   if not os.path.isfile(path):
     raise FileNotFoundError(f"missing file: {path}")
   try:
     k = np.loadtxt(path).reshape(3, 3)
   except ValueError as e:
     raise ValueError(f"intrinsics {path} is not a 3x3 matrix: {e}") from e
-  return np.array([k[0, 0], k[1, 1], k[0, 2], k[1, 2]], np.float32)
+  return labels.check_intrinsics(path, [k[0, 0], k[1, 1], k[0, 2], k[1, 2]])
 
 
 def read_label(path: str) -> NocsLabel:
@@ -43,33 +42,30 @@ def read_label(path: str) -> NocsLabel:
 
   So scale * size is the metric box and [scale R | t] is the gt_RTs AG-Pose evaluates.
   """
+  raw = labels.load_dict(path, "label file", _KEYS)
   try:
-    with open(path, "rb") as f:
-      raw = pickle.load(f)
-  except (OSError, pickle.UnpicklingError, EOFError) as e:
-    raise ValueError(f"cannot read label file {path}: {e}") from e
-  missing = [key for key in _KEYS if key not in raw]
-  if missing:
-    raise ValueError(f"label file {path} lacks keys {missing}")
-  n = len(raw["instance_ids"])
-  dims = np.asarray(raw["gt_scales"], np.float32).reshape(n, 3)
+    n = len(raw["instance_ids"])
+  except TypeError:
+    raise ValueError(f"{path}: field 'instance_ids' is not a sequence") from None
+  dims = labels.field(raw, "gt_scales", path, np.float32, (n, 3))
+  labels.check_finite(path, gt_scales=dims)
   scales = np.linalg.norm(dims, axis=1)
   if np.any(scales <= 0):
-    raise ValueError(f"label file {path} has an instance with zero gt_scales")
-  class_ids = np.asarray(raw["class_ids"], np.int32).reshape(n)
-  if np.any((class_ids < 1) | (class_ids > len(CATEGORIES))):
-    raise ValueError(f"class id outside 1..{len(CATEGORIES)} in {path}")
-  return NocsLabel(
-    class_ids=class_ids,
-    bboxes=np.asarray(raw["bboxes"], np.int32).reshape(n, 4),
+    i = int(np.flatnonzero(scales <= 0)[0])
+    raise ValueError(f"{path}: gt_scales of instance {i} is zero")
+  label = NocsLabel(
+    class_ids=labels.field(raw, "class_ids", path, np.int32, (n,)),
+    bboxes=labels.field(raw, "bboxes", path, np.int32, (n, 4)),
     scales=scales,
     sizes=dims / scales[:, None],
-    rotations=np.asarray(raw["rotations"], np.float32).reshape(n, 3, 3),
-    translations=np.asarray(raw["translations"], np.float32).reshape(n, 3),
-    instance_ids=np.asarray(raw["instance_ids"], np.int32).reshape(n),
+    rotations=labels.field(raw, "rotations", path, np.float32, (n, 3, 3)),
+    translations=labels.field(raw, "translations", path, np.float32, (n, 3)),
+    instance_ids=labels.field(raw, "instance_ids", path, np.int32, (n,)),
     model_list=[""] * n,
     handle_visibility=np.ones(n, bool),
   )
+  labels.check_label(path, label, len(CATEGORIES))
+  return label
 
 
 def _scene_images(root: str, pattern: str) -> list[tuple[str, str]]:
@@ -142,6 +138,11 @@ class HouseCat6DTrainSource:
 
   def __len__(self) -> int:
     return len(self._image)
+
+  @property
+  def image_ids(self) -> np.ndarray:
+    """(len,) int32: the image of each instance (the training draw picks an image first)."""
+    return self._image
 
   def __getitem__(self, index: int) -> InstanceRecord | None:
     index = int(index)

@@ -1,7 +1,7 @@
 """Loading and checking of the per-image files the dataset readers share.
 
 Colour, depth, instance mask and NOCS map loaders decode the official encodings exactly
-(predecessors.md §4.1) and raise an error that names the file for anything they cannot
+(docs/conventions.md#nocs) and raise an error that names the file for anything they cannot
 read: a missing file, an undecodable one, a depth of the wrong dtype, or images of one
 frame whose sizes disagree. `fill_missing` is the predecessors' multiscale depth
 completion. `SkipLog` records what a reader or the preparation tool skipped, and why.
@@ -189,6 +189,12 @@ def _at_or_below_first_valid(depth: np.ndarray) -> np.ndarray:
 
 def fill_missing(depth: np.ndarray, max_depth: float = 3.0) -> np.ndarray:
   """Fills depth holes by multiscale dilation, as the predecessors' `fill_missing`.
+
+  Which images: Leeiieeo/AG-Pose `provider/nocs_dataset.py` fills every depth it reads (CAMERA
+  composed and REAL training depth, REAL275 and CAMERA25 composed test depth), JiehongLin/VI-Net
+  `provider/dataset.py` every training image when training for REAL275 and the REAL275 test
+  depth; the readers take a `fill_holes` switch (config `data.fill_holes`,
+  `data.fill_holes_camera`).
 
   The predecessors (AG-Pose/VI-Net/DPDN `fill_missing(depth_mm, 1000, 1)`) run Ku et al.'s
   "In Defense of Classical Image Processing" multiscale completion on depth in metres with

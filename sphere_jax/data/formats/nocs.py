@@ -1,6 +1,6 @@
 """Readers of the NOCS datasets (CAMERA25 / REAL275) in their official on-disk layout.
 
-Layout, keys and encodings: DESIGN.md §5 and predecessors.md §4.1. `NocsTrainSource`
+Layout, keys and encodings: docs/conventions.md#nocs. `NocsTrainSource`
 yields one `InstanceRecord` per annotated instance of the `*_label.pkl` files (written by
 `python -m sphere_jax.data.prepare`); `NocsTestSource` yields one `TestImage` per
 segmentation-results pickle, with the detections to estimate and the ground truth block the
@@ -11,13 +11,14 @@ they hold paths and small index arrays and open image files only in `__getitem__
 import glob
 import logging
 import os
-import pickle
 from typing import NamedTuple
 
 import numpy as np
 
 from sphere_jax import config
-from sphere_jax.data.formats import images
+from sphere_jax.data.formats import images, labels
+from sphere_jax.data.formats.labels import NocsLabel as NocsLabel
+from sphere_jax.data.formats.labels import write_label as write_label
 from sphere_jax.data.types import InstanceRecord
 
 # (fx, fy, cx, cy) of the two NOCS cameras.
@@ -32,7 +33,6 @@ MIN_TEST_PIXELS = 16
 # GT instances of a results pickle match `_mask.png` instances of the same class whose box
 # differs by at most this many pixels in total (SPD's `annotate_test_data` rule).
 BBOX_MATCH_TOLERANCE = 5
-_LABEL_KEYS = ("class_ids", "bboxes", "scales", "sizes", "rotations", "translations")
 
 
 def intrinsics_for(source: str) -> np.ndarray:
@@ -42,58 +42,9 @@ def intrinsics_for(source: str) -> np.ndarray:
   return (CAMERA_INTRINSICS if source == "camera" else REAL_INTRINSICS).copy()
 
 
-class NocsLabel(NamedTuple):
-  """The contents of one `*_label.pkl` (n instances), the keys DPDN's preprocessing writes."""
-
-  class_ids: np.ndarray  # (n,) int32, 1-based
-  bboxes: np.ndarray  # (n, 4) int32 (y1, x1, y2, x2), x2/y2 exclusive
-  scales: np.ndarray  # (n,) float32: NOCS -> metric scale
-  sizes: np.ndarray  # (n, 3) float32: NOCS-normalised box dims; metric size = scale * size
-  rotations: np.ndarray  # (n, 3, 3) float32, object -> camera
-  translations: np.ndarray  # (n, 3) float32 metres
-  instance_ids: np.ndarray  # (n,) int32: ids in `_mask.png`
-  model_list: list[str]
-  handle_visibility: np.ndarray  # (n,) bool; all True when the file has no such key
-
-
 def read_label(path: str) -> NocsLabel:
-  """Reads and checks a `*_label.pkl`; errors name the file."""
-  try:
-    with open(path, "rb") as f:
-      raw = pickle.load(f)
-  except (OSError, pickle.UnpicklingError, EOFError) as e:
-    raise ValueError(f"cannot read label file {path}: {e}") from e
-  missing = [k for k in (*_LABEL_KEYS, "instance_ids") if k not in raw]
-  if missing:
-    raise ValueError(f"label file {path} lacks keys {missing}")
-  n = len(raw["instance_ids"])
-  return NocsLabel(
-    class_ids=np.asarray(raw["class_ids"], np.int32).reshape(n),
-    bboxes=np.asarray(raw["bboxes"], np.int32).reshape(n, 4),
-    scales=np.asarray(raw["scales"], np.float32).reshape(n),
-    sizes=np.asarray(raw["sizes"], np.float32).reshape(n, 3),
-    rotations=np.asarray(raw["rotations"], np.float32).reshape(n, 3, 3),
-    translations=np.asarray(raw["translations"], np.float32).reshape(n, 3),
-    instance_ids=np.asarray(raw["instance_ids"], np.int32).reshape(n),
-    model_list=list(raw.get("model_list", [""] * n)),
-    handle_visibility=np.asarray(raw.get("handle_visibility", np.ones(n)), bool).reshape(n),
-  )
-
-
-def write_label(path: str, label: NocsLabel) -> None:
-  """Writes a `*_label.pkl` with the keys and dtypes of DPDN's preprocessing."""
-  raw = {
-    "class_ids": [int(c) for c in label.class_ids],
-    "bboxes": np.asarray(label.bboxes, np.int32),
-    "scales": np.asarray(label.scales, np.float32),
-    "sizes": np.asarray(label.sizes, np.float32),
-    "rotations": np.asarray(label.rotations, np.float32),
-    "translations": np.asarray(label.translations, np.float32),
-    "instance_ids": [int(i) for i in label.instance_ids],
-    "model_list": list(label.model_list),
-  }
-  with open(path, "wb") as f:
-    pickle.dump(raw, f)
+  """Reads and checks a `*_label.pkl` (`labels.read_label`); errors name the file and field."""
+  return labels.read_label(path, len(CATEGORIES))
 
 
 def read_list(path: str) -> list[str]:
@@ -122,7 +73,7 @@ class NocsTrainSource:
     use_composed_depth: CAMERA only: read camera_full_depths/<split>/..._composed.png (object
       depth composed onto a real background) when that folder exists for every listed
       split; `depth_source` says which depth is used. A listed composed file that is then
-      missing is an error, never a silent fall back (predecessors.md §6.5).
+      missing is an error, never a silent fall back (VI-Net's fall-back: docs/conventions.md#nocs).
     fill_holes: run `images.fill_missing` on every depth image (REAL275 in the predecessors).
     min_valid_pixels: an instance needs this many mask pixels with depth.
   """
@@ -180,13 +131,14 @@ class NocsTrainSource:
     self._translation = np.concatenate([lb.translations for _, lb in rows])
     self._size = np.concatenate([lb.scales[:, None] * lb.sizes for _, lb in rows])
     self._handle = np.concatenate([lb.handle_visibility for _, lb in rows])
-    bad = np.flatnonzero((self._category < 0) | (self._category >= len(CATEGORIES)))
-    if bad.size:
-      entry = self.entries[self._image[bad[0]]]
-      raise ValueError(f"class id outside 1..{len(CATEGORIES)} in {entry}_label.pkl")
 
   def __len__(self) -> int:
     return len(self._image)
+
+  @property
+  def image_ids(self) -> np.ndarray:
+    """(len,) int32: the image of each instance (the training draw picks an image first)."""
+    return self._image
 
   def prefix(self, index: int) -> str:
     """File prefix (without '_color.png') of instance `index`'s image."""
@@ -330,6 +282,10 @@ class NocsTestSource:
     results_dir: folder of results_*.pkl, absolute or relative to root/segmentation_results
       (e.g. DPDN's 'test_trainedwithMask'); default root/segmentation_results/<dataset>.
     fill_holes: run `images.fill_missing` on the depth.
+    use_composed_depth: CAMERA25 only: read camera_full_depths/<path>_composed.png for each
+      camera/<path> image, when root/camera_full_depths/val exists (Leeiieeo/AG-Pose
+      `provider/nocs_dataset.py` `TestDataset`: `load_composed_depth`); a composed file that is
+      then missing is an error. `depth_source` says which depth is used.
   """
 
   def __init__(
@@ -339,6 +295,7 @@ class NocsTestSource:
     masks: str = "gt",
     results_dir: str | None = None,
     fill_holes: bool = False,
+    use_composed_depth: bool = False,
   ):
     if dataset not in ("CAMERA25", "REAL275"):
       raise ValueError(f"dataset must be 'CAMERA25' or 'REAL275', got {dataset!r}")
@@ -353,23 +310,25 @@ class NocsTestSource:
     if not self.files:
       raise FileNotFoundError(f"no results_*.pkl in {self.results_dir}")
     self.skips = images.SkipLog()
+    composed = os.path.isdir(os.path.join(self.root, "camera_full_depths", "val"))
+    use = use_composed_depth and dataset == "CAMERA25" and composed
+    self.depth_source = "composed" if use else "raw"
 
   def __len__(self) -> int:
     return len(self.files)
 
+  def depth_path(self, image_path: str) -> str:
+    """The depth file of a results pickle's image path (without 'data/')."""
+    if self.depth_source == "composed" and image_path.startswith("camera/"):
+      rest = image_path[len("camera/") :]
+      return os.path.join(self.root, "camera_full_depths", rest + "_composed.png")
+    return os.path.join(self.root, image_path + "_depth.png")
+
   def _read_results(self, path: str) -> dict:
-    try:
-      with open(path, "rb") as f:
-        data = pickle.load(f)
-    except (OSError, pickle.UnpicklingError, EOFError) as e:
-      raise ValueError(f"cannot read results file {path}: {e}") from e
     needed = ["image_path", "gt_class_ids", "gt_bboxes", "gt_RTs", "gt_scales"]
     if self.masks == "mrcnn":
       needed += ["pred_class_ids", "pred_bboxes", "pred_scores"]
-    missing = [k for k in needed if k not in data]
-    if missing:
-      raise ValueError(f"results file {path} lacks keys {missing}")
-    return data
+    return labels.load_dict(path, "results file", tuple(needed))
 
   def __getitem__(self, index: int) -> TestImage:
     path = self.files[int(index)]
@@ -379,12 +338,18 @@ class NocsTestSource:
     prefix = os.path.join(self.root, image_path)
     mask_path = prefix + "_mask.png" if self.masks == "gt" else None  # mrcnn: not needed
     frame = images.load_frame(
-      prefix + "_color.png", prefix + "_depth.png", mask_path, self.fill_holes
+      prefix + "_color.png", self.depth_path(image_path), mask_path, self.fill_holes
     )
     height, width = frame.depth.shape
-    gt_class_ids = np.asarray(data["gt_class_ids"], np.int32).reshape(-1)
-    m = len(gt_class_ids)
-    gt_bboxes = np.asarray(data["gt_bboxes"], np.int32).reshape(m, 4)
+    m = np.size(data["gt_class_ids"])
+    gt_class_ids = labels.field(data, "gt_class_ids", path, np.int32, (m,))
+    gt_bboxes = labels.field(data, "gt_bboxes", path, np.int32, (m, 4))
+    gt_rts = labels.field(data, "gt_RTs", path, np.float32, (m, 4, 4))
+    gt_scales = labels.field(data, "gt_scales", path, np.float32, (m, 3))
+    labels.check_class_ids(path, "gt_class_ids", gt_class_ids, len(CATEGORIES))
+    labels.check_boxes(path, "gt_bboxes", gt_bboxes)
+    labels.check_poses(path, "gt_RTs", gt_rts)
+    labels.check_finite(path, gt_scales=gt_scales)
     if self.masks == "gt":
       matched = match_gt_instances(
         images.read_meta(prefix + "_meta.txt"), frame.instance_ids, gt_class_ids, gt_bboxes
@@ -401,8 +366,10 @@ class NocsTestSource:
       bboxes = gt_bboxes
       scores = np.ones(m, np.float32)
     else:
-      class_ids = np.asarray(data["pred_class_ids"], np.int32).reshape(-1) - 1
-      k = len(class_ids)
+      k = np.size(data["pred_class_ids"])
+      class_ids = labels.field(data, "pred_class_ids", path, np.int32, (k,))
+      labels.check_class_ids(path, "pred_class_ids", class_ids, len(CATEGORIES))
+      class_ids = class_ids - 1
       unmatched = np.zeros(k, bool)
       raw_masks = data.get("pred_masks", data.get("pred_mask"))
       if raw_masks is None:
@@ -418,8 +385,9 @@ class NocsTestSource:
           f"{(height, width, k)} for image {prefix}_color.png"
         )
       det_masks = np.moveaxis(raw_masks, -1, 0)
-      bboxes = np.asarray(data["pred_bboxes"], np.int32).reshape(k, 4)
-      scores = np.asarray(data["pred_scores"], np.float32).reshape(k)
+      bboxes = labels.field(data, "pred_bboxes", path, np.int32, (k, 4))
+      scores = labels.field(data, "pred_scores", path, np.float32, (k,))
+      labels.check_finite(path, pred_scores=scores)
     valid = valid_detections(det_masks, class_ids, frame.depth, len(CATEGORIES))
     for j in np.flatnonzero(~valid & ~unmatched):
       self.skips.add("detection without enough depth pixels", f"{path} (detection {j})")
@@ -437,9 +405,9 @@ class NocsTestSource:
       symmetric=np.isin(class_ids, list(SYMMETRIC_IDS)),
       gt_class_ids=gt_class_ids,
       gt_bboxes=gt_bboxes,
-      gt_RTs=np.asarray(data["gt_RTs"], np.float32).reshape(m, 4, 4),
-      gt_scales=np.asarray(data["gt_scales"], np.float32).reshape(m, 3),
-      gt_handle_visibility=np.asarray(
-        data.get("gt_handle_visibility", np.ones(m)), np.int32
-      ).reshape(m),
+      gt_RTs=gt_rts,
+      gt_scales=gt_scales,
+      gt_handle_visibility=labels.field(
+        data, "gt_handle_visibility", path, np.int32, (m,), np.ones(m)
+      ),
     )

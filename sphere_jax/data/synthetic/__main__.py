@@ -17,6 +17,13 @@ def main(argv: list[str] | None = None) -> None:
   parser.add_argument("--test", type=int, default=100, help="test images (camera/val)")
   parser.add_argument("--seed", type=int, default=0)
   parser.add_argument("--depth-noise", action="store_true", help="sensor-like depth noise, holes")
+  parser.add_argument(
+    "--difficulty",
+    choices=("standard", "hard"),
+    default="standard",
+    help="hard: extra occluders, Kinect-like depth noise and holes, imperfect "
+    "segmentation-results masks (GT labels and masks stay exact)",
+  )
   parser.add_argument("--workers", type=int, default=2)
   parser.add_argument("--train-models", type=int, default=50, help="models per category, train")
   parser.add_argument("--val-models", type=int, default=10, help="models per category, val")
@@ -42,6 +49,7 @@ def main(argv: list[str] | None = None) -> None:
     train_models=args.train_models,
     val_models=args.val_models,
     progress=progress,
+    difficulty=args.difficulty,
   )
   print(file=sys.stderr)
   print(

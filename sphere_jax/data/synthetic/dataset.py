@@ -7,7 +7,11 @@ of workers. Besides the per-image files (see `writer`), the dataset root gets:
   camera/train_list_all.txt, camera/val_list_all.txt   every image ("train/00000/0000")
   camera/train_list.txt      the train images with at least one labelled instance
   obj_models/camera_train.pkl, camera_val.pkl   model_id -> (1024, 3) float32 NOCS - 0.5 points
-  synthetic_info.json        what was generated
+  synthetic_info.json        what was generated (the hard split adds "difficulty", "hard")
+
+With difficulty 'hard' (see `hard`), the test split's segmentation-results pickles hold
+imperfect masks (and their boxes) as detections, `_depth.png` holds sensor-like depth, and
+occluders join every scene; `_label.pkl`, `_mask.png` and `_coord.png` stay the exact GT.
 """
 
 import contextlib
@@ -21,6 +25,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
+from sphere_jax.data.synthetic import hard as hard_lib
 from sphere_jax.data.synthetic import labels, raster, render, scene, shapes, writer
 
 VERSION = 1
@@ -37,21 +42,45 @@ class ImageSummary(NamedTuple):
 
 
 def render_image(
-  seed: int, split: str, index: int, models_per_category: int, depth_noise: bool = False
+  seed: int,
+  split: str,
+  index: int,
+  models_per_category: int,
+  depth_noise: bool = False,
+  difficulty: str = "standard",
 ) -> tuple[render.Frame, labels.Annotation, int]:
-  """Frame and labels of one image, re-drawn (deterministically) until `labels.acceptable`."""
+  """Frame and labels of one image, re-drawn (deterministically) until `labels.acceptable`.
+
+  difficulty 'hard' adds the hard split's occluders; its sensor depth and imperfect
+  detections come after the labels, in `hard_detections`.
+  """
+  hard = hard_lib.HARD if hard_lib.check_difficulty(difficulty) == "hard" else None
   for attempt in range(MAX_ATTEMPTS):
-    frame = scene.sample_frame(seed, split, index, models_per_category, depth_noise, attempt)
+    frame = scene.sample_frame(
+      seed, split, index, models_per_category, depth_noise, attempt, hard=hard
+    )
     annotation = labels.annotate(frame)
     if labels.acceptable(annotation):
       break
   return frame, annotation, attempt + 1
 
 
+def hard_detections(seed: int, split: str, index: int, frame, annotation):
+  """The hard split's (frame with sensor depth, MaskCorruption), from the image's own RNG."""
+  rng = np.random.default_rng([seed, 6, scene.SPLIT_CODES[split], index])
+  return hard_lib.degrade(frame, annotation, rng)
+
+
 def _image_task(args) -> ImageSummary:
-  root, seed, split, index, models_per_category, depth_noise = args
-  frame, annotation, attempts = render_image(seed, split, index, models_per_category, depth_noise)
-  writer.write_frame(root, split, index, frame, annotation)
+  root, seed, split, index, models_per_category, depth_noise, difficulty = args
+  frame, annotation, attempts = render_image(
+    seed, split, index, models_per_category, depth_noise, difficulty
+  )
+  detections = None
+  if difficulty == "hard":
+    frame, corrupted = hard_detections(seed, split, index, frame, annotation)
+    detections = corrupted.masks
+  writer.write_frame(root, split, index, frame, annotation, detections)
   kept = set(annotation.instance_ids)
   return ImageSummary(
     split,
@@ -88,6 +117,7 @@ def generate(
   train_models: int = 50,
   val_models: int = 10,
   progress=None,
+  difficulty: str = "standard",
 ) -> dict:
   """Writes the dataset under `out` and returns the contents of synthetic_info.json.
 
@@ -99,7 +129,12 @@ def generate(
     workers: processes (1 = in this process).
     train_models, val_models: procedural models per category in each split (disjoint).
     progress: optional callable(done_images, total_images).
+    difficulty: 'standard' | 'hard' (`hard`: occluders, sensor depth and imperfect
+      segmentation-results masks; the GT stays exact). 'standard' writes exactly what this
+      generator always wrote.
   """
+  if hard_lib.check_difficulty(difficulty) == "hard" and depth_noise:
+    raise ValueError("difficulty='hard' has its own depth corruption: drop depth_noise")
   for name, value in (("num_train", num_train), ("num_test", num_test)):
     if value < 0:
       raise ValueError(f"{name} must be >= 0, got {value}")
@@ -113,7 +148,7 @@ def generate(
     for split, _, n in splits
   }
   image_tasks = [
-    (out, seed, split, i, n_models, depth_noise)
+    (out, seed, split, i, n_models, depth_noise, difficulty)
     for split, n_images, n_models in splits
     for i in range(n_images)
   ]
@@ -137,13 +172,13 @@ def generate(
       if progress is not None:
         progress(done + 1, len(image_tasks))
   info = _write_lists_and_info(
-    out, summaries, seed, depth_noise, num_train, num_test, train_models, val_models
+    out, summaries, seed, depth_noise, num_train, num_test, train_models, val_models, difficulty
   )
   return info
 
 
 def _write_lists_and_info(
-  out, summaries, seed, depth_noise, num_train, num_test, train_models, val_models
+  out, summaries, seed, depth_noise, num_train, num_test, train_models, val_models, difficulty
 ) -> dict:
   def write_list(name, keys):
     with open(os.path.join(out, "camera", name), "w") as f:
@@ -201,6 +236,9 @@ def _write_lists_and_info(
       "unlabelled_instances": "in _mask.png and _meta.txt, not in _label.pkl or results pkl",
     },
   }
+  if difficulty != "standard":  # the standard split's info stays byte-identical
+    info["difficulty"] = difficulty
+    info["hard"] = hard_lib.HARD.to_json()
   with open(os.path.join(out, "synthetic_info.json"), "w") as f:
     json.dump(info, f, indent=2)
     f.write("\n")

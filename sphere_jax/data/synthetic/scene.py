@@ -4,7 +4,8 @@ World frame: y up, the table top is the plane y = 0. Objects stand upright-ish (
 small tilt for most, up to 30 degrees for a quarter of the non-laptops), resting on the table
 and not interpenetrating; up to two untextured distractor primitives (boxes, cylinders, balls)
 may join them. The camera looks at the group from 25-80 degrees elevation and 0.5-1.5 m with a
-small roll, using the CAMERA25 intrinsics. Poses are object -> OpenCV camera:
+small roll, using the CAMERA25 intrinsics. The hard split adds standing boards in front of
+the objects (`_occluders`), from an RNG stream of their own. Poses are object -> OpenCV camera:
 p_cam = scale * R @ (nocs - 0.5) + t.
 """
 
@@ -13,6 +14,7 @@ import functools
 import numpy as np
 
 from sphere_jax.data.synthetic import appearance, raster, render, shapes
+from sphere_jax.data.synthetic import hard as hard_lib
 from sphere_jax.data.synthetic import mesh as mesh_lib
 
 SPLIT_CODES = {"train": 0, "val": 1}
@@ -90,6 +92,62 @@ def _look_at(eye: np.ndarray, target: np.ndarray, roll: float) -> np.ndarray:
   return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ np.stack([right, down, forward])
 
 
+def _occluder_model(width: float, height: float, thickness: float) -> tuple[shapes.Model, float]:
+  """A standing board (a cereal box, a book) of the given metric size: (model, diagonal)."""
+  half = 0.5 * np.array([width, height, thickness])
+  mesh, size = shapes.normalise(mesh_lib.box(-half, half, 0))
+  model = shapes.Model("occluder", -1, mesh, mesh_lib.vertex_normals(mesh), size)
+  return model, float(2 * np.linalg.norm(half))
+
+
+def _occluders(rng, params, xz, radii, heights, num_objects: int, eye: np.ndarray) -> list:
+  """Extra occluders between the camera and the objects (the hard split).
+
+  Each is a board standing on the table in front of an object, facing the camera, clear of
+  everything placed; its height hides a fraction `occluder_cover` of the object's height as the
+  camera sees it: from elevation tan(e) = eye height / ground distance, a board at distance d
+  in front must be h_obj + d tan(e) tall to hide the whole object (capped at
+  `occluder_max_height`, so a near top-down view is hardly occluded). Returns (model, scale,
+  world rotation, look, world translation) tuples.
+  """
+  placed = list(zip(list(xz), radii))
+  out = []
+  for k in range(int(rng.integers(params.occluders[0], params.occluders[1] + 1))):
+    j = (k + int(rng.integers(0, num_objects))) % num_objects
+    toward = eye[[0, 2]] - xz[j]
+    reach = float(np.linalg.norm(toward))
+    toward /= reach
+    side = np.array([-toward[1], toward[0]])
+    cover = rng.uniform(*params.occluder_cover)
+    look = appearance.sample_look(0, rng)
+    for _ in range(20):
+      width = rng.uniform(*params.occluder_width) * 2 * radii[j]
+      thickness = rng.uniform(*params.occluder_thickness)
+      d = radii[j] + 0.5 * thickness + rng.uniform(0.005, 0.06)
+      p = xz[j] + d * toward + rng.uniform(-0.3, 0.3) * radii[j] * side
+      tan_e = eye[1] / max(float(np.linalg.norm(eye[[0, 2]] - p)), 1e-3)
+      height = min(cover * (heights[j] + d * tan_e), params.occluder_max_height)
+      radius = 0.5 * float(np.hypot(width, thickness))
+      clear = all(np.linalg.norm(p - q) >= radius + r + 0.005 for q, r in placed)
+      if clear and d <= 0.8 * reach and np.linalg.norm(eye[[0, 2]] - p) >= radius + 0.05:
+        placed.append((p, radius))
+        model, scale = _occluder_model(width, height, thickness)
+        # Width along `side`: rotation_y(a) takes x to (cos a, 0, -sin a).
+        yaw = np.arctan2(-side[1], side[0]) + np.deg2rad(rng.uniform(-15, 15))
+        t = np.array([p[0], 0.5 * height, p[1]])
+        out.append(
+          (
+            model,
+            scale,
+            mesh_lib.rotation_y(yaw),
+            look._replace(pattern=np.zeros_like(look.pattern)),
+            t,
+          )
+        )
+        break
+  return out
+
+
 def sample_frame(
   seed: int,
   split: str,
@@ -98,12 +156,14 @@ def sample_frame(
   depth_noise: bool = False,
   attempt: int = 0,
   camera: raster.Camera = raster.CAMERA25,
+  hard: hard_lib.HardParams | None = None,
 ) -> render.Frame:
   """Samples and renders image `index` of `split` ('train' or 'val').
 
   Every draw comes from RNGs seeded by (seed, split, index, attempt), the scene folder
   (seed, split, index // 10) and the models' own seeds, so the output does not depend on which
-  process renders it or in what order.
+  process renders it or in what order. With `hard`, extra occluders join the scene from their
+  own RNG stream (seed, 5, split, index, attempt): every other draw is the standard split's.
   """
   if split not in SPLIT_CODES:
     raise ValueError(f"split must be one of {sorted(SPLIT_CODES)}, got {split!r}")
@@ -160,6 +220,17 @@ def sample_frame(
     float(rng.uniform(0.25, 0.5)),
   )
   view = render.View(r_wc, eye, target[[0, 2]] + rng.uniform(-0.2, 0.2, 2), light)
+  if hard is not None:
+    occ_rng = np.random.default_rng([seed, 5, SPLIT_CODES[split], index, attempt])
+    heights = [float(np.ptp(v[:, 1])) for v in world[:num_objects]]
+    placed = _occluders(occ_rng, hard, xz, radii, heights, num_objects, eye)
+    for model, scale, rot, look, t in placed:
+      models.append(model)
+      scales.append(scale)
+      rot_w.append(rot)
+      looks.append(look)
+      ids.append(0)
+      t_world.append(t)
 
   instances = [
     render.Instance(i, m, float(s), r_wc @ r, r_wc @ (t - eye), look)

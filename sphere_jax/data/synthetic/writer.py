@@ -1,4 +1,4 @@
-"""Writes frames in the NOCS CAMERA25 on-disk layout (predecessors.md section 4.1).
+"""Writes frames in the NOCS CAMERA25 on-disk layout (docs/conventions.md#nocs).
 
 Per image, under `<root>/camera/<split>/<scene:05d>/<image:04d>`:
   _color.png  8-bit BGR;  _depth.png  uint16 millimetres, 0 invalid;
@@ -56,8 +56,14 @@ def label_dict(annotation: labels.Annotation) -> dict:
   }
 
 
-def segmentation_dict(annotation: labels.Annotation, key: str) -> dict:
-  """The standard per-image segmentation-results pickle, detections = ground truth."""
+def segmentation_dict(
+  annotation: labels.Annotation, key: str, detections: np.ndarray | None = None
+) -> dict:
+  """The standard per-image segmentation-results pickle.
+
+  Detections are the ground truth, or, given (H, W, n) `detections` masks (the hard split's
+  imperfect ones), those masks with their own boxes; classes and scores stay the GT's.
+  """
   n = len(annotation.instance_ids)
   rts = np.zeros((n, 4, 4))
   rts[:, :3, :3] = annotation.scales[:, None, None].astype(np.float64) * annotation.rotations
@@ -72,16 +78,32 @@ def segmentation_dict(annotation: labels.Annotation, key: str) -> dict:
     "gt_scales": annotation.sizes.astype(np.float64),
     "gt_handle_visibility": np.array(annotation.handle_visibility, np.int64),
     "pred_class_ids": class_ids.copy(),
-    "pred_bboxes": annotation.bboxes.copy(),
+    "pred_bboxes": annotation.bboxes.copy() if detections is None else _boxes(detections),
     "pred_scores": np.ones(n, np.float32),
-    "pred_masks": annotation.masks,
+    "pred_masks": annotation.masks if detections is None else detections,
   }
 
 
+def _boxes(masks: np.ndarray) -> np.ndarray:
+  """(n, 4) int32 y1, x1, y2, x2 (exclusive ends) of (H, W, n) non-empty masks."""
+  boxes = []
+  for k in range(masks.shape[-1]):
+    rows = np.nonzero(masks[..., k].any(1))[0]
+    cols = np.nonzero(masks[..., k].any(0))[0]
+    boxes.append([rows[0], cols[0], rows[-1] + 1, cols[-1] + 1])
+  return np.array(boxes, np.int32).reshape(-1, 4)
+
+
 def write_frame(
-  root: str, split: str, index: int, frame: render.Frame, annotation: labels.Annotation
+  root: str,
+  split: str,
+  index: int,
+  frame: render.Frame,
+  annotation: labels.Annotation,
+  detections: np.ndarray | None = None,
 ) -> None:
-  """Writes one image's files (and, for the test split, its segmentation-results pickle)."""
+  """Writes one image's files (and, for the test split, its segmentation-results pickle,
+  with `detections` masks instead of the GT ones when given)."""
   key = image_key(split, index)
   prefix = os.path.join(root, "camera", key)
   os.makedirs(os.path.dirname(prefix), exist_ok=True)
@@ -101,4 +123,4 @@ def write_frame(
     scene_id, image_id = key.split("/")[1:]
     path = os.path.join(seg_dir, f"results_val_{scene_id}_{image_id}.pkl")
     with open(path, "wb") as f:
-      pickle.dump(segmentation_dict(annotation, key), f, protocol=PICKLE_PROTOCOL)
+      pickle.dump(segmentation_dict(annotation, key, detections), f, protocol=PICKLE_PROTOCOL)

@@ -1,0 +1,26 @@
+"""Studies: every variant x seed trained and evaluated as its own resumable workdir, then tabled.
+
+  python -m sphere_jax.study --base configs/synthetic.py --vary loss=l1,l2,hyperbolic_l2 \
+      --seeds 3 --out studies/loss [--set train.num_steps=1200] [--one-at-a-time] [--extend]
+
+Arguments:
+  --vary KEY=V1,V2   a switch and its values; KEY is a config path (`model.grid`) or an alias
+                     (plan.ALIASES: loss, grid, backbone, image, rgb, radius, layers, attention,
+                     nside, width, steps, lr, batch). Several --vary form a grid; with
+                     --one-at-a-time they form rows that each change one switch from the base.
+  --seeds N | 1,5,7  seeds per variant (N: seeds 1..N), passed as --config.seed.
+  --set KEY=V        a fixed override of every run (e.g. a shorter budget).
+  --eval-split NAME:KEY=V[;KEY=V]   evaluate every run on another test set too (its workdir's
+                     config with these overrides, e.g. the hard synthetic split).
+  --extend           add runs (values, seeds, splits) to an existing study.
+  --table-only       rewrite the tables from the runs on disk, run nothing.
+
+Layout of --out: study.json (the plan), study.lock, <variant>/seed<k>/ (a train.py workdir plus
+study_run.json and the subprocess logs), table.md, table.json, study.png. Each run is a
+`train.py` then an `evaluate.py` subprocess (`execute`); a study killed at any point (kill -9
+of its process group) continues where it stopped when re-invoked with the same arguments, and
+its table is computed only from the runs' own metrics.json files (`table`).
+
+A fork's loss joins a study by registering it in `sphere_jax.losses` (`@losses.register`) and
+naming it: `--vary loss=hyperbolic_l2,my_loss`.
+"""
