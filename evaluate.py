@@ -86,6 +86,7 @@ def evaluate_workdir(workdir: str, config, out_dir: str, step, max_images, overl
     masks=stats.masks,  # a GT-mask run's rows say "(GT masks)"
     baselines=baselines,
     nocs_error=errors,
+    dataset=config.data.name,  # the paper's NOCS-error rows stand beside REAL275 runs only
   )
   if overlays:
     shown = [source[i] for i in range(min(overlays, stats.images))]

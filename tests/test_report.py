@@ -120,3 +120,17 @@ def test_nocs_errors_hand_computed():
   with pytest.raises(ValueError, match="origin"):
     report.nocs_errors(np.zeros((1, 1, 3)), np.ones((1, 1, 3)))
   assert "| DPDN (paper) | 16.62 | 10.50 |" in report.nocs_error_table(report.PUBLISHED_NOCS_ERRORS)
+
+
+def test_nocs_error_table_shows_the_paper_rows_beside_real275_runs_only(metrics, tmp_path):
+  errs = report.NocsErrors(np.array([4.0]), np.array([3.0]))
+  for dataset, paper_rows in (("synthetic", False), ("real275", True), (None, False)):
+    files = report.write_report(
+      metrics, str(tmp_path / str(dataset)), name="run", masks="gt", nocs_error=errs,
+      dataset=dataset, verbose=False,
+    )  # fmt: skip
+    text = open(files.nocs_errors).read()
+    assert "| run (GT masks) | 4.00 | 3.00 |" in text
+    assert ("SpherePose (paper)" in text) == paper_rows and ("DPDN (paper)" in text) == paper_rows
+    assert "does not state its scale" in text  # the distance column's scale is said plainly
+

@@ -38,6 +38,14 @@ PUBLISHED = {
   },
 }
 # The paper's NOCS-error table (REAL275): mean NOCS angle (deg) and distance (x100).
+# The paper's NOCS-error table: REAL275 only, so these rows stand only beside a REAL275 run.
+PUBLISHED_NOCS_ERRORS_DATASET = "real275"
+# What the distance column means (see `nocs_errors`): the paper does not state its scale.
+NOCS_DISTANCE_NOTE = (
+  "Distance: mean ||pred - gt|| x 100 of the unit NOCS vectors R^T A. The paper does not state "
+  "its scale (its 3.89 fits vectors of radius 0.5, not 1), so only the angle column compares "
+  "like with like."
+)
 PUBLISHED_NOCS_ERRORS = {
   "DPDN (paper)": (16.62, 10.50),
   "AG-Pose (paper)": (10.36, 5.88),
@@ -225,6 +233,7 @@ def write_report(
   masks: str | None = None,
   baselines: Mapping[str, Run] | None = None,
   nocs_error: NocsErrors | None = None,
+  dataset: str | None = None,
   columns: tuple[str, ...] = PAPER_COLUMNS,
   verbose: bool = True,
 ) -> ReportFiles:
@@ -238,7 +247,9 @@ def write_report(
       "(GT masks)" to `name` (`masked_name`). Required with `baselines`: published rows are
       never tabled beside a run whose masks are not stated.
     baselines: extra rows for table.md, e.g. PUBLISHED["real275"].
-    nocs_error: optional NOCS errors of the run, tabled beside PUBLISHED_NOCS_ERRORS.
+    nocs_error: optional NOCS errors of the run, tabled beside PUBLISHED_NOCS_ERRORS when
+      `dataset` is REAL275 (the paper's table), alone otherwise.
+    dataset: the run's dataset name (config.data.name).
     columns: table.md columns.
     verbose: print table.md and the per-category table.
   """
@@ -272,7 +283,8 @@ def write_report(
   if nocs_error is not None:
     errors_path = os.path.join(out_dir, "nocs_errors.md")
     with open(errors_path, "w") as f:
-      f.write(nocs_error_table({name: nocs_error, **PUBLISHED_NOCS_ERRORS}))
+      published = PUBLISHED_NOCS_ERRORS if dataset == PUBLISHED_NOCS_ERRORS_DATASET else {}
+      f.write(nocs_error_table({name: nocs_error, **published}) + "\n" + NOCS_DISTANCE_NOTE + "\n")
   if verbose:
     print(table)
     print(per_category)
