@@ -1,0 +1,49 @@
+"""Tests of scripts/ablation_report.py: the verdict rule and the rendering of a study's table."""
+
+import json
+import os
+import sys
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(__file__)), "scripts"))
+
+import ablation_report  # noqa: E402
+
+
+def cell(*values):
+  mean = sum(values) / len(values)
+  std = (sum((v - mean) ** 2 for v in values) / (len(values) - 1)) ** 0.5 if len(values) > 1 else 0
+  return {"n": len(values), "mean": mean, "std": std, "min": min(values), "max": max(values)}
+
+
+def test_verdict_rule():
+  base = cell(10.0, 12.0)
+  assert ablation_report.verdict(cell(13.0, 14.0), base, +2.0) == "holds"
+  assert ablation_report.verdict(cell(7.0, 9.0), base, -2.0) == "holds"
+  assert ablation_report.verdict(cell(13.0, 14.0), base, -2.0) == "reversed"
+  assert ablation_report.verdict(cell(11.0, 14.0), base, +2.0) == "within spread"
+  assert ablation_report.verdict(cell(12.0, 14.0), base, +2.0) == "within spread"  # touching
+  assert ablation_report.verdict(None, base, +2.0) == "not run yet"
+  assert ablation_report.verdict(cell(13.0, 14.0), base, 0.0) == "paper: equal"
+
+
+def row(m5, m10, angle):
+  metrics = {"5deg2cm": {"mean": m5}, "10deg5cm": {"mean": m10}, "IoU75": {"mean": m5}}
+  return {"evaluated_seeds": list(range(m5["n"])), "metrics": metrics | {"nocs_angle_deg": angle}}
+
+
+def test_rendered_table_reads_the_study_numbers(tmp_path, capsys):
+  rows = {
+    "base": row(cell(14.0, 15.0), cell(37.0, 38.0), {"mean": cell(24.0, 24.5)}),
+    "loss.name=l2": row(cell(10.0, 11.0), cell(37.5, 39.0), {"mean": cell(25.0, 26.0)}),
+    "model.num_layers=0": row(cell(16.0, 17.0), cell(20.0, 21.0), {"mean": cell(40.0, 41.0)}),
+  }
+  (tmp_path / "table.json").write_text(json.dumps({"splits": {"test": rows}}))
+  assert ablation_report.main([str(tmp_path)]) == 0
+  text = capsys.readouterr().out
+  l2 = next(line for line in text.splitlines() if line.startswith("| L2 |"))
+  # Paper: L2 is 4.0 below hyperbolic L2 at 5deg2cm (holds here) and 5.0 at 10deg5cm (overlap).
+  assert "10.5 ± 0.7 (10.0–11.0)" in l2 and "holds (-4.0); within spread (-5.0)" in l2
+  l0 = next(line for line in text.splitlines() if line.startswith("| 0 |"))
+  assert "reversed (-32.9); holds (-20.0)" in l0 and "40.50 ± 0.71" in l0
+  assert "| Smooth L1 | 0 |" in text and "not in this study" in text
+  assert ablation_report.main([str(tmp_path), "--split", "hard"]) == 2
