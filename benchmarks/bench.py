@@ -229,6 +229,12 @@ def define_flags(fv: flags.FlagValues, argv: list[str] | None = None) -> None:
     "compile_repeats", 1, "compiles per variant, in alternating order (median)", 1, flag_values=fv
   )
   flags.DEFINE_string("out", None, "write bench.json and bench.md into this folder", flag_values=fv)
+  flags.DEFINE_string(
+    "baseline",
+    None,
+    "bench.json of another checkout's run on this machine: print now / then",
+    flag_values=fv,
+  )
   flags.DEFINE_bool(
     "quick", False, "size=quick preset, small shapes: < 3 min on CPU", flag_values=fv
   )
@@ -317,6 +323,8 @@ def bench(fv: flags.FlagValues) -> int:
     tables.append(
       old_new.comparison_table(f"inference, batch {batch}", results["infer"], old_new.INFER_FIGURES)
     )
+  if fv.baseline:
+    tables += baseline_tables(results, fv.baseline)
   load = results["load_average"], results["load_average_after"]
   tables.append(f"load average (1, 5, 15 min) before {load[0]}, after {load[1]}")
   text = "\n\n".join(tables)
@@ -328,6 +336,18 @@ def bench(fv: flags.FlagValues) -> int:
     with open(os.path.join(fv.out, "bench.md"), "w") as f:
       f.write(text + "\n")
   return 0
+
+
+def baseline_tables(results: dict, path: str) -> list[str]:
+  """now / then tables against a recorded bench.json (the old code's run, same machine)."""
+  with open(path) as f:
+    then = json.load(f)
+  peaks = (results.get("matmul", {}).get("flops_per_s"), then.get("matmul", {}).get("flops_per_s"))
+  out = [f"baseline: {path} (jax {then.get('jax')}, load {then.get('load_average')})"]
+  for part, figures in (("train", old_new.TRAIN_FIGURES), ("infer", old_new.INFER_FIGURES)):
+    if part in results and part in then:
+      out.append(old_new.baseline_table(part, results[part], then[part], figures, peaks))
+  return out
 
 
 def config_flags_overrides(fv: flags.FlagValues) -> dict:

@@ -110,3 +110,26 @@ def comparison_table(title: str, per_variant: dict[str, dict], figures) -> str:
       cells.append("" if v is None or not old else f"{v / old:.2f}x")
     lines.append("| " + " | ".join([label, *cells]) + " |")
   return "\n".join(lines)
+
+
+def baseline_table(title: str, now: dict, then: dict, figures, peaks=(None, None)) -> str:
+  """Markdown: this run's figures beside a recorded run's (`--baseline`, another checkout on
+  the same machine), variant by variant, with now / then ratios. `peaks` (now, then) are the
+  two runs' matmul peaks: a time ratio divided by the peak ratio corrects for a machine that
+  was busier in one run than in the other (a memory-bound step is corrected only in part)."""
+  head = [title, "then", "now", "now / then", "now / then, per matmul peak"]
+  lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+  scale = peaks[0] / peaks[1] if all(peaks) else None
+  for name in [n for n in now if n in then]:
+    for label, key, fmt, higher in figures:
+      a, b = now[name].get(key), then[name].get(key)
+      if a is None or b is None:
+        continue
+      ratio = a / b if b else float("nan")
+      timed = key in ("step_s", "steps_per_s", "batch_s", "instances_per_s")
+      fair = (
+        "" if scale is None or not timed else f"{ratio / scale if higher else ratio * scale:.2f}x"
+      )
+      cells = [f"{name}: {label}", format(b, fmt), format(a, fmt), f"{ratio:.2f}x", fair]
+      lines.append("| " + " | ".join(cells) + " |")
+  return "\n".join(lines)

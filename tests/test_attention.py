@@ -138,3 +138,18 @@ def test_unknown_name_and_bad_chunk_raise():
     attention.get("flash")
   with pytest.raises(ValueError, match="attention_chunk"):
     attention.chunked_attention(*_qkv(0, t=8), chunk=0)
+
+
+def test_softmax_matches_jax_dot_product_attention():
+  """The einsum kernel against jax.nn's implementation: values and gradients, float32."""
+  q, k, v = (jnp.asarray(x) for x in _qkv(4, t=96))
+  w = _weights(q.shape, q.dtype)
+  ours = lambda q, k, v: jnp.sum(jnp.sin(attention.softmax_attention(q, k, v)) * w)
+  theirs = lambda q, k, v: jnp.sum(jnp.sin(jax.nn.dot_product_attention(q, k, v)) * w)
+  np.testing.assert_allclose(
+    attention.softmax_attention(q, k, v), jax.nn.dot_product_attention(q, k, v), atol=1e-6
+  )
+  for a, b in zip(jax.grad(ours, (0, 1, 2))(q, k, v), jax.grad(theirs, (0, 1, 2))(q, k, v)):
+    np.testing.assert_allclose(a, b, atol=1e-6)
+  via = attention.get("softmax", implementation="xla")(q, k, v)
+  np.testing.assert_array_equal(via, jax.nn.dot_product_attention(q, k, v, implementation="xla"))

@@ -88,7 +88,7 @@ def model_config() -> ml_collections.ConfigDict:
   m.mlp_ratio = 4
   m.attention = "softmax"  # softmax | chunked | linear
   m.attention_chunk = 512  # query chunk for the memory-efficient path
-  m.attention_implementation = ""  # '' (XLA) | cudnn, passed to jax.nn.dot_product_attention
+  m.attention_implementation = ""  # '' (XLA einsums) | xla | cudnn (jax.nn.dot_product_attention)
   # Initial value of the learnable (M, C) position embedding (the paper leaves it open):
   # anchor_fourier (random Fourier features of the anchor directions: neighbouring cells start
   # alike, so empty cells learn from their neighbours sooner) | trunc_normal (ViT-style).

@@ -93,18 +93,23 @@ def farthest_point_sample(
   else:
     eligible = jnp.sum(points * points, axis=-1) > skip_sq_norm
 
+  # Distances on planar coordinates (three contiguous N-vectors): on (N, 3) rows, reducing over
+  # the minor axis of 3, the vmapped loop ran 15x slower on CPU (39 ms against 2.6 ms for 16
+  # clouds, 512 -> 128; the same indices), for about 0.3 s more compile per call.
+  px, py, pz = points.T
+
   def step(carry, _):
-    min_d2, last = carry
+    min_d2, last = carry  # last: (3,) coordinates of the latest sample
     # Direct differences, as the kernel: exact 0 for the chosen points themselves.
-    d2 = jnp.sum(jnp.square(points - points[last]), axis=-1)
+    d2 = jnp.square(px - last[0]) + jnp.square(py - last[1]) + jnp.square(pz - last[2])
     min_d2 = jnp.minimum(min_d2, d2)
     nxt = jnp.argmax(jnp.where(eligible, min_d2, -1.0)).astype(jnp.int32)
-    return (min_d2, nxt), nxt
+    return (min_d2, points[nxt]), nxt
 
   # The reference's loop as a scan that emits each index: no carried index buffer and no
   # scatter into it. (Under jax 0.12.1 a vmapped loop of any form fails on a batch sharded over
   # an Explicit mesh axis; the project's Auto mesh is fine.)
-  init = (jnp.full((num,), jnp.inf, points.dtype), jnp.int32(0))
+  init = (jnp.full((num,), jnp.inf, points.dtype), points[0])
   _, rest = lax.scan(step, init, length=n - 1)
   return jnp.concatenate([jnp.zeros((1,), jnp.int32), rest])
 
@@ -114,9 +119,12 @@ def ball_query_from_sq_dists(sq_dists: jax.Array, radius: float, k: int) -> jax.
 
   The j-th hit of a row (0-based) is the first index where the running hit count reaches j + 1,
   found by binary search in the (non-decreasing) cumulative count. This is linear in N and
-  sort-free; on CPU at N = 2048, S = 512, k = 16 and 32 it matched or beat (by up to 30%) the
-  equivalent `-top_k(-where(hit, index, N), k)`, for about 1 s more XLA compile time per
-  PointNet++ (eight queries). Slots beyond the number of hits come out as N
+  sort-free. The search runs as a rolled loop (`searchsorted(method='scan')`): for the eight
+  queries of one PointNet++ on CPU it compiled in 4.5 s against 11.1 s unrolled (paper shapes:
+  N = 2048, S = 512, k = 16 and 32; 6.7 s against 9.6 s at the CPU default's) and ran as fast
+  (151 ms against 156 ms), and beat `-top_k(-where(hit, index, N), k)` (210 ms) and the
+  searchsorted 'compare_all' and 'sort' methods (799 and 558 ms), all with equal indices
+  (measured on the 2-core CPU while it was loaded). Slots beyond the number of hits come out as N
   and are replaced by the first hit, or by 0 when there is no hit (the CUDA buffer is
   zero-initialised).
 
@@ -140,7 +148,7 @@ def ball_query_from_sq_dists(sq_dists: jax.Array, radius: float, k: int) -> jax.
   count = jnp.cumsum(sq_dists < r2, axis=1, dtype=jnp.int32)  # (S, N) hits so far
   targets = jnp.arange(1, k + 1, dtype=jnp.int32)
   first_reaching = jax.vmap(
-    lambda row: jnp.searchsorted(row, targets, side="left", method="scan_unrolled")
+    lambda row: jnp.searchsorted(row, targets, side="left", method="scan")
   )
   idx = first_reaching(count).astype(jnp.int32)  # N where the row has fewer hits
   idx = jnp.where(idx == num, idx[:, :1], idx)  # pad with the first hit

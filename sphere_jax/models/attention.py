@@ -2,9 +2,9 @@
 
 Three interchangeable kernels, picked by `config.model.attention`:
 
-- `softmax`: exact attention through `jax.nn.dot_product_attention` (XLA on CPU; cuDNN flash
-  attention on GPU with `attention_implementation='cudnn'`). Its (H, T, T) logits make memory
-  quadratic in the number of cells T.
+- `softmax`: exact attention, two einsums and a softmax (XLA); `attention_implementation=
+  'cudnn'` hands it to `jax.nn.dot_product_attention` (cuDNN flash attention on GPU). Its
+  (H, T, T) logits make memory quadratic in the number of cells T.
 - `chunked`: the same exact softmax attention, evaluated one block of queries at a time under
   `lax.map` (Rabe & Staats 2021, "Self-attention does not need O(n^2) memory"), so the live
   logits are (H, chunk, T): memory grows linearly in T for a fixed chunk. Gradients are
@@ -28,8 +28,19 @@ NAMES = ("softmax", "chunked", "linear")  # the values of config.model.attention
 def softmax_attention(
   q: jax.Array, k: jax.Array, v: jax.Array, *, implementation: str | None = None
 ) -> jax.Array:
-  """Exact scaled dot-product attention. q, k, v: (T, H, D) -> (T, H, D)."""
-  return jax.nn.dot_product_attention(q, k, v, implementation=implementation)
+  """Exact scaled dot-product attention. q, k, v: (T, H, D) -> (T, H, D).
+
+  With no `implementation` the two einsums and a softmax are written out: the same values and
+  gradients as `jax.nn.dot_product_attention`'s XLA path (bitwise, on CPU at (192, 4, 16)),
+  without its grouped-query reshapes and mask broadcasts over the (H, T, T) logits, which
+  cost 10% of an attention forward and backward on CPU. A named implementation ('cudnn',
+  'xla') goes to `jax.nn.dot_product_attention`.
+  """
+  if implementation:
+    return jax.nn.dot_product_attention(q, k, v, implementation=implementation)
+  # Scale q, (T, H, D), rather than the (H, T, T) logits.
+  logits = jnp.einsum("thd,shd->hts", q * q.shape[-1] ** -0.5, k)
+  return jnp.einsum("hts,shd->thd", jax.nn.softmax(logits, axis=-1), v)
 
 
 def chunked_attention(q: jax.Array, k: jax.Array, v: jax.Array, *, chunk: int = 512) -> jax.Array:
@@ -52,7 +63,7 @@ def chunked_attention(q: jax.Array, k: jax.Array, v: jax.Array, *, chunk: int = 
 
   @jax.checkpoint
   def one_block(q_block):
-    return jax.nn.dot_product_attention(q_block, k, v)
+    return softmax_attention(q_block, k, v)
 
   out = jax.lax.map(one_block, q_blocks)
   return out.reshape(num_chunks * chunk, *q.shape[1:])[:t]
