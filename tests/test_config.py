@@ -109,9 +109,12 @@ def test_unknown_fields_pass_and_missing_known_ones_are_skipped():
   del c["data"]
   assert config_lib.config_problems(c) == []
   c["model"]["grid"] = "cube"
-  assert config_lib.config_problems(c) == [
+  problems = config_lib.config_problems(c)
+  # The built-in grids first; a fork's grid registered by another test in this process
+  # (tests/test_contributing.py's icosahedron) may follow them.
+  assert len(problems) == 1 and problems[0].startswith(
     "model.grid='cube': expected one of healpix|equirectangular|super_fibonacci"
-  ]
+  ), problems
 
 
 def test_bools_are_not_numbers_and_numbers_are_not_bools():
