@@ -80,3 +80,17 @@ def test_compiles_alternate_their_order_and_report_the_median():
   assert order == ["a", "b", "b", "a", "a", "b"]  # a later compile is not always the same one
   assert figs["a"]["compile_s_all"] == [1.0, 4.0, 5.0] and figs["a"]["compile_s"] == 4.0
   assert figs["b"]["compile_s_all"] == [2.0, 3.0, 6.0] and figs["b"]["other"] == "b"
+
+
+def test_baseline_table_gives_now_over_then_and_corrects_for_the_peak():
+  then = {"old": {"step_s": 0.4, "steps_per_s": 2.5, "compile_s": 30.0}}
+  now = {"old": {"step_s": 0.2, "steps_per_s": 5.0, "compile_s": 33.0}, "scan": {"step_s": 1.0}}
+  # The second run's machine was twice as fast at a matmul: half of the 2x is the machine.
+  text = old_new.baseline_table("train", now, then, old_new.TRAIN_FIGURES, peaks=(200.0, 100.0))
+  rows = {line.split(" | ")[0].lstrip("| "): line for line in text.splitlines()[2:]}
+  assert rows["old: step (s)"].endswith("| 0.400 | 0.200 | 0.50x | 1.00x |")
+  assert rows["old: steps/s"].endswith("| 2.50 | 5.00 | 2.00x | 1.00x |")
+  assert rows["old: compile (s)"].endswith("| 30.0 | 33.0 | 1.10x |  |")  # not a timed rate
+  assert not any(k.startswith("scan") for k in rows)  # only variants both runs have
+  no_peak = old_new.baseline_table("train", now, then, old_new.TRAIN_FIGURES)
+  assert "| 0.400 | 0.200 | 0.50x |  |" in no_peak
