@@ -78,8 +78,8 @@ def named_scopes():
 
 
 def scope_of(op_name: str) -> str:
-  """'Outer.call > Inner.call fwd|bwd' from an HLO op_name; the op_name itself if unscoped."""
-  labels = [m for m in re.findall(r"([A-Z]\w*\.\w+)", op_name)]
+  """'Outer.call > Inner.call fwd|bwd' of an HLO op_name; '(outside the scoped modules) ..'."""
+  labels = re.findall(r"([A-Z]\w*\.\w+)", op_name)
   direction = "bwd" if "transpose(" in op_name else "fwd"
   if not labels:
     return f"(outside the scoped modules) {direction}"
