@@ -2,6 +2,7 @@
 
   python scripts/ablation_report.py studies/ablations            # prints the markdown
   python scripts/ablation_report.py studies/ablations --split hard
+  python scripts/ablation_report.py studies/grid768 --tables grid   # one table of the five
 
 Reads `<study>/table.json` (written by `python -m sphere_jax.study`, itself computed from the
 runs' own metrics.json and eval/nocs_errors.md), never a number typed in by hand, except the
@@ -28,9 +29,9 @@ METRICS = ("5deg2cm", "10deg5cm")  # the paper's columns with a measured twin
 PAPER_COLUMNS = ("5deg2cm", "5deg5cm", "10deg2cm", "10deg5cm")
 FULL = (58.2, 67.4, 76.2, 88.2)  # the paper's full model (every table's best-setting row)
 
-# (title, [(label, study variant or None, paper values)], index of the base's row)
-TABLES = (
-  (
+# key: (title, [(label, study variant or None, paper values)], index of the base's row)
+TABLES = {
+  "loss": (
     "Correspondence loss (the paper's loss ablation table)",
     [
       ("L1", "loss.name=l1", (56.0, 64.6, 74.4, 86.1)),
@@ -41,7 +42,7 @@ TABLES = (
     ],
     4,
   ),
-  (
+  "grid": (
     "Spherical grid (the paper's grid ablation table)",
     [
       ("HEALPix (base)", "base", FULL),
@@ -50,7 +51,7 @@ TABLES = (
     ],
     0,
   ),
-  (
+  "backbone": (
     "Point cloud backbone (the paper's backbone and point-feature ablation tables)",
     [
       ("None (base)", "base", (55.9, 64.6, 74.3, 86.7)),
@@ -59,7 +60,7 @@ TABLES = (
     ],
     0,
   ),
-  (
+  "features": (
     "Point-wise features: RGB and radius (the paper's point-feature ablation table)",
     [
       ("RGB and radius (base)", "base", FULL),
@@ -68,7 +69,7 @@ TABLES = (
     ],
     0,
   ),
-  (
+  "layers": (
     "Encoder layers (the paper's encoder ablation table)",
     [
       ("0", "model.num_layers=0", (20.7, 23.9, 56.2, 65.8)),
@@ -79,7 +80,7 @@ TABLES = (
     ],
     1,
   ),
-)
+}
 
 # Orderings between two variants that the paper's text names (neither of them the base).
 PAIRS = (
@@ -118,10 +119,13 @@ def verdict(row: dict | None, ref: dict | None, paper_delta: float) -> str:
   return "holds" if (row["mean"] > ref["mean"]) == (paper_delta > 0) else "reversed"
 
 
-def render(table: dict, split: str) -> str:
+def render(table: dict, split: str, keys: tuple[str, ...] = tuple(TABLES)) -> str:
+  """The markdown of the tables named by `keys` and of the orderings among their rows."""
   rows = table["splits"][split]
   out = []
-  for title, entries, base_index in TABLES:
+  shown = set()
+  for title, entries, base_index in (TABLES[k] for k in keys):
+    shown |= {variant for _, variant, _ in entries}
     base_paper = entries[base_index][2]
     head = [
       "row", "seeds", "paper 5deg2cm", "measured 5deg2cm", "paper 10deg5cm", "measured 10deg5cm",
@@ -149,9 +153,12 @@ def render(table: dict, split: str) -> str:
         cells.append("; ".join(verdicts))
       out.append("| " + " | ".join(cells) + " |")
     out.append("")
+  pairs = [p for p in PAIRS if {p[1], p[2]} <= shown]
+  if not pairs:
+    return "\n".join(out)
   out += ["### Orderings between two variants", ""]
   out += ["| ordering (paper 5deg2cm) | measured 5deg2cm | verdict |", "|---|---|---|"]
-  for label, a, b, (pa, pb) in PAIRS:
+  for label, a, b, (pa, pb) in pairs:
     sa, sb = stat(rows, a, "5deg2cm"), stat(rows, b, "5deg2cm")
     got = "not run yet" if sa is None or sb is None else f"{sa['mean']:.1f} vs {sb['mean']:.1f}"
     out.append(f"| {label} ({pa} vs {pb}) | {got} | {verdict(sa, sb, pa - pb)} |")
@@ -162,7 +169,19 @@ def main(argv=None) -> int:
   parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   parser.add_argument("study", help="the study folder (holds table.json)")
   parser.add_argument("--split", default="test", help="evaluation split of the table (test)")
+  parser.add_argument(
+    "--tables",
+    default=",".join(TABLES),
+    help=f"comma-separated tables to print, of {','.join(TABLES)} (all)",
+  )
   args = parser.parse_args(argv)
+  keys = tuple(k for k in args.tables.split(",") if k)
+  unknown = [k for k in keys if k not in TABLES]
+  if unknown or not keys:
+    print(
+      f"error: --tables: unknown {unknown or 'empty'}; choose from {list(TABLES)}", file=sys.stderr
+    )
+    return 2
   path = os.path.join(args.study, "table.json")
   try:
     with open(path) as f:
@@ -173,7 +192,7 @@ def main(argv=None) -> int:
   if args.split not in table.get("splits", {}):
     print(f"error: {path}: no split {args.split!r} (has {list(table.get('splits', {}))})")
     return 2
-  print(render(table, args.split), end="")
+  print(render(table, args.split, keys), end="")
   return 0
 
 

@@ -47,3 +47,25 @@ def test_rendered_table_reads_the_study_numbers(tmp_path, capsys):
   assert "reversed (-32.9); holds (-20.0)" in l0 and "40.50 ± 0.71" in l0
   assert "| Smooth L1 | 0 |" in text and "not in this study" in text
   assert ablation_report.main([str(tmp_path), "--split", "hard"]) == 2
+
+
+def test_tables_option_prints_the_named_tables_and_their_orderings(tmp_path, capsys):
+  rows = {
+    "base": row(cell(14.0, 15.0), cell(37.0, 38.0), {"mean": cell(24.0, 24.5)}),
+    "model.grid=equirectangular": row(cell(9.0, 10.0), cell(30.0, 31.0), {"mean": cell(26, 27)}),
+    "model.grid=super_fibonacci": row(cell(11.0, 12.0), cell(33.0, 34.0), {"mean": cell(25, 26)}),
+  }
+  (tmp_path / "table.json").write_text(json.dumps({"splits": {"test": rows}}))
+  assert ablation_report.main([str(tmp_path), "--tables", "grid"]) == 0
+  text = capsys.readouterr().out
+  assert [line for line in text.splitlines() if line.startswith("### ")] == [
+    "### Spherical grid (the paper's grid ablation table)",
+    "### Orderings between two variants",
+  ]
+  # HEALPix > equirectangular by 2.5 in the paper: holds, ranges apart; the one pair shown is
+  # the grid's (11.5 vs 9.5, the paper's 56.5 vs 55.7: holds).
+  assert "holds (-2.5); holds (-4.6)" in text
+  assert "| Super-Fibonacci > equirectangular (56.5 vs 55.7) | 11.5 vs 9.5 | holds |" in text
+  assert "Hyperbolic L1 > L1" not in text
+  assert ablation_report.main([str(tmp_path), "--tables", "grid,nope"]) == 2
+  assert "unknown ['nope']" in capsys.readouterr().err
