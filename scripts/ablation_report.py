@@ -15,6 +15,20 @@ the paper compares it with:
 * reversed: the opposite sign, ranges apart;
 * not run yet: a row without evaluated seeds.
 
+Beside it, a paired verdict: seed k of every row trains on the same batches in the same order
+(every draw of the data pipeline follows from the seed) and, where a row's parameters have the
+base's shapes (the loss rows), from the same initial weights; so the per-seed difference row
+minus reference cancels what the seed does to both. It prints the mean of those differences
+over the seeds both rows ran and how many of them have the paper's sign:
+
+* holds (k/k): every seed's difference has the paper's sign;
+* reversed (k/k): every one the opposite sign;
+* mixed (j/k): some each way (a zero difference counts as neither).
+
+With 2-3 seeds this is a count, not a significance test: for a row no different from its
+reference, every seed with the paper's sign happens by chance 1 time in 8 with 3 seeds, 1 in 4
+with 2.
+
 The paper's rows are compared with the study's base row (the CPU default), which in the
 backbone and encoder tables is not the paper's full model: there the paper's own row of the
 base's setting (no backbone; L = 2) is the reference of the paper's difference.
@@ -119,6 +133,28 @@ def verdict(row: dict | None, ref: dict | None, paper_delta: float) -> str:
   return "holds" if (row["mean"] > ref["mean"]) == (paper_delta > 0) else "reversed"
 
 
+def seed_values(rows: dict, variant: str, metric: str) -> dict[str, float]:
+  """{seed: class-mean value} of a row's evaluated seeds."""
+  cell = rows.get(variant, {}).get("metrics", {}).get(metric, {}).get("mean") or {}
+  return cell.get("values", {})
+
+
+def paired_verdict(row: dict[str, float], ref: dict[str, float], paper_delta: float) -> str:
+  """The paired rule of the module docstring over the seeds both rows ran."""
+  seeds = sorted(set(row) & set(ref), key=int)
+  if not seeds:
+    return "not run yet"
+  diffs = [row[k] - ref[k] for k in seeds]
+  mean = sum(diffs) / len(diffs)
+  if paper_delta == 0:
+    return f"{mean:+.1f}, paper: equal"
+  agree = sum(1 for d in diffs if d * paper_delta > 0)
+  oppose = sum(1 for d in diffs if d * paper_delta < 0)
+  n = len(diffs)
+  word = "holds" if agree == n else "reversed" if oppose == n else "mixed"
+  return f"{mean:+.1f}, {word} ({oppose if word == 'reversed' else agree}/{n})"
+
+
 def render(table: dict, split: str, keys: tuple[str, ...] = tuple(TABLES)) -> str:
   """The markdown of the tables named by `keys` and of the orderings among their rows."""
   rows = table["splits"][split]
@@ -130,12 +166,13 @@ def render(table: dict, split: str, keys: tuple[str, ...] = tuple(TABLES)) -> st
     head = [
       "row", "seeds", "paper 5deg2cm", "measured 5deg2cm", "paper 10deg5cm", "measured 10deg5cm",
       "measured IoU75", "NOCS angle (deg)", "verdict (5deg2cm; 10deg5cm)",
+      "paired difference, verdict (5deg2cm; 10deg5cm)",
     ]  # fmt: skip
     out += [f"### {title}", "", "| " + " | ".join(head) + " |", "|---|" + ":-:|" * (len(head) - 1)]
     for label, variant, paper in entries:
       if variant is None:
         cells = [label, "-", f"{paper[0]:.1f}", "not in this study", f"{paper[3]:.1f}"]
-        out.append("| " + " | ".join(cells + [""] * 4) + " |")
+        out.append("| " + " | ".join(cells + [""] * 5) + " |")
         continue
       s5, s10 = (stat(rows, variant, m) for m in METRICS)
       seeds = rows.get(variant, {}).get("evaluated_seeds", [])
@@ -143,25 +180,32 @@ def render(table: dict, split: str, keys: tuple[str, ...] = tuple(TABLES)) -> st
       cells += [cell_text(s10), cell_text(stat(rows, variant, "IoU75"))]
       cells.append(cell_text(stat(rows, variant, "nocs_angle_deg"), ".2f"))
       if variant == "base":
-        cells.append("(the reference)")
+        cells += ["(the reference)", ""]
       else:
-        verdicts = []
+        verdicts, paired = [], []
         for m in METRICS:
           j = PAPER_COLUMNS.index(m)
           d = paper[j] - base_paper[j]
           verdicts.append(f"{verdict(stat(rows, variant, m), stat(rows, 'base', m), d)} ({d:+.1f})")
-        cells.append("; ".join(verdicts))
+          v, ref = seed_values(rows, variant, m), seed_values(rows, "base", m)
+          paired.append(paired_verdict(v, ref, d))
+        cells += ["; ".join(verdicts), "; ".join(paired)]
       out.append("| " + " | ".join(cells) + " |")
     out.append("")
   pairs = [p for p in PAIRS if {p[1], p[2]} <= shown]
   if not pairs:
     return "\n".join(out)
   out += ["### Orderings between two variants", ""]
-  out += ["| ordering (paper 5deg2cm) | measured 5deg2cm | verdict |", "|---|---|---|"]
+  out += ["| ordering (paper 5deg2cm) | measured 5deg2cm | verdict | paired difference, verdict |"]
+  out += ["|---|---|---|---|"]
   for label, a, b, (pa, pb) in pairs:
     sa, sb = stat(rows, a, "5deg2cm"), stat(rows, b, "5deg2cm")
     got = "not run yet" if sa is None or sb is None else f"{sa['mean']:.1f} vs {sb['mean']:.1f}"
-    out.append(f"| {label} ({pa} vs {pb}) | {got} | {verdict(sa, sb, pa - pb)} |")
+    va, vb = seed_values(rows, a, "5deg2cm"), seed_values(rows, b, "5deg2cm")
+    out.append(
+      f"| {label} ({pa} vs {pb}) | {got} | {verdict(sa, sb, pa - pb)} | "
+      f"{paired_verdict(va, vb, pa - pb)} |"
+    )
   return "\n".join(out) + "\n"
 
 

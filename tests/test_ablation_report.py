@@ -69,3 +69,46 @@ def test_tables_option_prints_the_named_tables_and_their_orderings(tmp_path, cap
   assert "Hyperbolic L1 > L1" not in text
   assert ablation_report.main([str(tmp_path), "--tables", "grid,nope"]) == 2
   assert "unknown ['nope']" in capsys.readouterr().err
+
+
+def seeded(values: dict) -> dict:
+  """A table cell with its per-seed values, as the study writes it."""
+  return cell(*values.values()) | {"values": {str(k): v for k, v in values.items()}}
+
+
+def test_paired_verdict_counts_seeds_with_the_papers_sign():
+  base = {"1": 10.0, "2": 20.0, "3": 30.0}
+  # Ranges overlap (within spread), but every seed is below its own base seed.
+  row = {"1": 9.0, "2": 18.0, "3": 27.5}
+  assert ablation_report.verdict(seeded(row), seeded(base), -1.0) == "within spread"
+  assert ablation_report.paired_verdict(row, base, -1.0) == "-1.8, holds (3/3)"
+  assert ablation_report.paired_verdict(row, base, +1.0) == "-1.8, reversed (3/3)"
+  mixed = {"1": 11.0, "2": 18.0, "3": 30.0}  # +1, -2, 0: the zero counts for neither sign
+  assert ablation_report.paired_verdict(mixed, base, +1.0) == "-0.3, mixed (1/3)"
+  # Only the seeds both rows ran are paired.
+  assert ablation_report.paired_verdict({"2": 21.0, "4": 0.0}, base, +1.0) == "+1.0, holds (1/1)"
+  assert ablation_report.paired_verdict({}, base, +1.0) == "not run yet"
+
+
+def test_rendered_table_has_the_paired_column(tmp_path, capsys):
+  m = {
+    "IoU75": {"mean": seeded({1: 1.0, 2: 1.0})},
+    "nocs_angle_deg": {"mean": seeded({1: 20, 2: 21})},
+  }
+  rows = {
+    "base": {"evaluated_seeds": [1, 2], "metrics": m | {
+      "5deg2cm": {"mean": seeded({1: 10.0, 2: 20.0})},
+      "10deg5cm": {"mean": seeded({1: 30.0, 2: 40.0})},
+    }},
+    "loss.name=l2": {"evaluated_seeds": [1, 2], "metrics": m | {
+      "5deg2cm": {"mean": seeded({1: 8.0, 2: 19.0})},
+      "10deg5cm": {"mean": seeded({1: 31.0, 2: 39.0})},
+    }},
+  }  # fmt: skip
+  (tmp_path / "table.json").write_text(json.dumps({"splits": {"test": rows}}))
+  assert ablation_report.main([str(tmp_path), "--tables", "loss"]) == 0
+  l2 = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("| L2 |"))
+  # Paper: L2 below hyperbolic L2 on both; here -2, -1 (holds) and +1, -1 (mixed).
+  assert l2.endswith(
+    "| within spread (-4.0); within spread (-5.0) | -1.5, holds (2/2); +0.0, mixed (1/2) |"
+  )
