@@ -2,7 +2,7 @@
 
   python scripts/ablation_report.py studies/ablations            # prints the markdown
   python scripts/ablation_report.py studies/ablations --split hard
-  python scripts/ablation_report.py studies/grid768 --tables grid   # one table of the five
+  python scripts/ablation_report.py STUDY --tables grid,loss   # some of the five tables
 
 Reads `<study>/table.json` (written by `python -m sphere_jax.study`, itself computed from the
 runs' own metrics.json and eval/nocs_errors.md), never a number typed in by hand, except the
@@ -109,9 +109,14 @@ PAIRS = (
 )
 
 
+def class_mean(rows: dict, variant: str, metric: str) -> dict:
+  """A row's class-mean cell of `metric` as the study writes it ({} when absent)."""
+  return rows.get(variant, {}).get("metrics", {}).get(metric, {}).get("mean") or {}
+
+
 def stat(rows: dict, variant: str, metric: str) -> dict | None:
-  cell = rows.get(variant, {}).get("metrics", {}).get(metric, {}).get("mean")
-  return cell if cell and cell.get("n") else None
+  cell = class_mean(rows, variant, metric)
+  return cell if cell.get("n") else None
 
 
 def cell_text(s: dict | None, fmt: str = ".1f") -> str:
@@ -135,8 +140,7 @@ def verdict(row: dict | None, ref: dict | None, paper_delta: float) -> str:
 
 def seed_values(rows: dict, variant: str, metric: str) -> dict[str, float]:
   """{seed: class-mean value} of a row's evaluated seeds."""
-  cell = rows.get(variant, {}).get("metrics", {}).get(metric, {}).get("mean") or {}
-  return cell.get("values", {})
+  return class_mean(rows, variant, metric).get("values", {})
 
 
 def paired_verdict(row: dict[str, float], ref: dict[str, float], paper_delta: float) -> str:
