@@ -159,6 +159,35 @@ def paired_verdict(row: dict[str, float], ref: dict[str, float], paper_delta: fl
   return f"{mean:+.1f}, {word} ({oppose if word == 'reversed' else agree}/{n})"
 
 
+def md_row(cells: list[str]) -> str:
+  return "| " + " | ".join(cells) + " |"
+
+
+def row_cells(rows: dict, label: str, variant: str, paper: tuple, base_paper: tuple) -> list[str]:
+  """One measured row: seeds, paper and measured values, the unpaired and paired verdicts."""
+  s5, s10 = (stat(rows, variant, m) for m in METRICS)
+  seeds = rows.get(variant, {}).get("evaluated_seeds", [])
+  cells = [label, str(len(seeds)), f"{paper[0]:.1f}", cell_text(s5), f"{paper[3]:.1f}"]
+  cells += [cell_text(s10), cell_text(stat(rows, variant, "IoU75"))]
+  cells.append(cell_text(stat(rows, variant, "nocs_angle_deg"), ".2f"))
+  if variant == "base":
+    return cells + ["(the reference)", ""]
+  verdicts, paired = [], []
+  for m in METRICS:
+    j = PAPER_COLUMNS.index(m)
+    d = paper[j] - base_paper[j]
+    verdicts.append(f"{verdict(stat(rows, variant, m), stat(rows, 'base', m), d)} ({d:+.1f})")
+    paired.append(paired_verdict(seed_values(rows, variant, m), seed_values(rows, "base", m), d))
+  return cells + ["; ".join(verdicts), "; ".join(paired)]
+
+
+HEAD = [
+  "row", "seeds", "paper 5deg2cm", "measured 5deg2cm", "paper 10deg5cm", "measured 10deg5cm",
+  "measured IoU75", "NOCS angle (deg)", "verdict (5deg2cm; 10deg5cm)",
+  "paired difference, verdict (5deg2cm; 10deg5cm)",
+]  # fmt: skip
+
+
 def render(table: dict, split: str, keys: tuple[str, ...] = tuple(TABLES)) -> str:
   """The markdown of the tables named by `keys` and of the orderings among their rows."""
   rows = table["splits"][split]
@@ -167,50 +196,31 @@ def render(table: dict, split: str, keys: tuple[str, ...] = tuple(TABLES)) -> st
   for title, entries, base_index in (TABLES[k] for k in keys):
     shown |= {variant for _, variant, _ in entries}
     base_paper = entries[base_index][2]
-    head = [
-      "row", "seeds", "paper 5deg2cm", "measured 5deg2cm", "paper 10deg5cm", "measured 10deg5cm",
-      "measured IoU75", "NOCS angle (deg)", "verdict (5deg2cm; 10deg5cm)",
-      "paired difference, verdict (5deg2cm; 10deg5cm)",
-    ]  # fmt: skip
-    out += [f"### {title}", "", "| " + " | ".join(head) + " |", "|---|" + ":-:|" * (len(head) - 1)]
+    out += [f"### {title}", "", md_row(HEAD), "|---|" + ":-:|" * (len(HEAD) - 1)]
     for label, variant, paper in entries:
       if variant is None:
         cells = [label, "-", f"{paper[0]:.1f}", "not in this study", f"{paper[3]:.1f}"]
-        out.append("| " + " | ".join(cells + [""] * 5) + " |")
-        continue
-      s5, s10 = (stat(rows, variant, m) for m in METRICS)
-      seeds = rows.get(variant, {}).get("evaluated_seeds", [])
-      cells = [label, str(len(seeds)), f"{paper[0]:.1f}", cell_text(s5), f"{paper[3]:.1f}"]
-      cells += [cell_text(s10), cell_text(stat(rows, variant, "IoU75"))]
-      cells.append(cell_text(stat(rows, variant, "nocs_angle_deg"), ".2f"))
-      if variant == "base":
-        cells += ["(the reference)", ""]
+        out.append(md_row(cells + [""] * 5))
       else:
-        verdicts, paired = [], []
-        for m in METRICS:
-          j = PAPER_COLUMNS.index(m)
-          d = paper[j] - base_paper[j]
-          verdicts.append(f"{verdict(stat(rows, variant, m), stat(rows, 'base', m), d)} ({d:+.1f})")
-          v, ref = seed_values(rows, variant, m), seed_values(rows, "base", m)
-          paired.append(paired_verdict(v, ref, d))
-        cells += ["; ".join(verdicts), "; ".join(paired)]
-      out.append("| " + " | ".join(cells) + " |")
+        out.append(md_row(row_cells(rows, label, variant, paper, base_paper)))
     out.append("")
   pairs = [p for p in PAIRS if {p[1], p[2]} <= shown]
-  if not pairs:
-    return "\n".join(out)
-  out += ["### Orderings between two variants", ""]
-  out += ["| ordering (paper 5deg2cm) | measured 5deg2cm | verdict | paired difference, verdict |"]
-  out += ["|---|---|---|---|"]
+  if pairs:
+    out += ["### Orderings between two variants", ""]
+    out += [
+      md_row(
+        ["ordering (paper 5deg2cm)", "measured 5deg2cm", "verdict", "paired difference, verdict"]
+      )
+    ]
+    out += ["|---|---|---|---|"]
   for label, a, b, (pa, pb) in pairs:
     sa, sb = stat(rows, a, "5deg2cm"), stat(rows, b, "5deg2cm")
     got = "not run yet" if sa is None or sb is None else f"{sa['mean']:.1f} vs {sb['mean']:.1f}"
-    va, vb = seed_values(rows, a, "5deg2cm"), seed_values(rows, b, "5deg2cm")
-    out.append(
-      f"| {label} ({pa} vs {pb}) | {got} | {verdict(sa, sb, pa - pb)} | "
-      f"{paired_verdict(va, vb, pa - pb)} |"
+    paired = paired_verdict(
+      seed_values(rows, a, "5deg2cm"), seed_values(rows, b, "5deg2cm"), pa - pb
     )
-  return "\n".join(out) + "\n"
+    out.append(md_row([f"{label} ({pa} vs {pb})", got, verdict(sa, sb, pa - pb), paired]))
+  return "\n".join(out) + ("\n" if pairs else "")
 
 
 def main(argv=None) -> int:
