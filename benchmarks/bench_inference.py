@@ -115,9 +115,10 @@ def run_benchmark(fv: flags.FlagValues) -> int:
     return 2
   import numpy as np
 
-  from sphere_jax import compile_cache, export, inference
+  from sphere_jax import compile_cache, inference
   from sphere_jax.data import datasets, eval_sampling
   from sphere_jax.data.formats import detections
+  from sphere_jax.inference import export
 
   compile_cache.enable()
   predictor = inference.Predictor.from_checkpoint(fv.workdir)

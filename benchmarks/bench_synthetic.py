@@ -16,7 +16,7 @@ import time
 from absl import flags
 
 from sphere_jax import command_line
-from sphere_jax.data.synthetic import __main__ as synthetic_cli
+from sphere_jax.cli import synthetic as synthetic_cli
 
 USAGE = """\
 Times the synthetic dataset generator (images/s) on a small set in a temporary folder.
@@ -24,7 +24,7 @@ usage: python benchmarks/bench_synthetic.py [--train=200] [--test=20] [--workers
 
 
 def _stage_breakdown(seed: int, count: int) -> None:
-  from sphere_jax.data.synthetic import dataset, labels, scene, writer
+  from sphere_jax.synthetic import dataset, labels, scene, writer
 
   out = tempfile.mkdtemp(prefix="bench_synthetic_stages_")
   try:
@@ -63,7 +63,7 @@ def define_flags(fv: flags.FlagValues, argv: list[str] | None = None) -> None:
 
 
 def bench(fv: flags.FlagValues) -> int:
-  from sphere_jax.data.synthetic import dataset
+  from sphere_jax.synthetic import dataset
 
   out = tempfile.mkdtemp(prefix="bench_synthetic_")
   total = fv.train + fv.test

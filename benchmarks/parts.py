@@ -224,7 +224,7 @@ def pipeline(config, root: str, *, generate: bool, quick: bool) -> dict:
   from sphere_jax.data import pipeline as pipeline_lib
   from sphere_jax.data import sample as sample_lib
   from sphere_jax.data.formats import nocs
-  from sphere_jax.data.synthetic.dataset import generate as generate_synthetic
+  from sphere_jax.synthetic.dataset import generate as generate_synthetic
 
   if generate:
     generate_synthetic(root, 12 if quick else 40, 0, seed=0, workers=1)

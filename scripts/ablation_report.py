@@ -4,7 +4,7 @@
   python scripts/ablation_report.py studies/ablations --split hard
   python scripts/ablation_report.py STUDY --tables grid,loss   # some of the five tables
 
-Reads `<study>/table.json` (written by `python -m sphere_jax.study`, itself computed from the
+Reads `<study>/table.json` (written by `python -m sphere_jax.cli.study`, itself computed from the
 runs' own metrics.json and eval/nocs_errors.md), never a number typed in by hand, except the
 paper's columns below (the SpherePose paper's ablation tables, REAL275). For every row it prints
 mean ± sample std over seeds and the min–max range, and a verdict per metric against the row

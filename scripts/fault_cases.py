@@ -152,7 +152,7 @@ class FaultCases:
   # -- 6: record shards ------------------------------------------------------------------------
   def records(self, fault):
     out = os.path.join(self.tmp, "shards")
-    build = self.run("-m", "sphere_jax.data.build_records", "--config", self.config, "--out", out)
+    build = self.run("-m", "sphere_jax.cli.build_records", "--config", self.config, "--out", out)
     recipe = build.returncode == 0 and os.path.isfile(os.path.join(out, "records_info.json"))
     check = [
       "-c",
@@ -237,8 +237,9 @@ class FaultCases:
                 f"{int(np.sum(out.inliers))} inliers", ok)  # fmt: skip
 
   def readers(self, fault):
-    from sphere_jax.data.formats import housecat6d, labels, safe_pickle
+    from sphere_jax.data.formats import housecat6d, labels
     from sphere_jax.eval import results_io
+    from sphere_jax.io import safe_pickle
 
     problems, notes = [], []
 
@@ -287,7 +288,7 @@ class FaultCases:
     agree = done.returncode == 1 and "at step 4 " in done.stderr and logged == [1, 2, 3]
     self.record(fault, f"metrics.jsonl logged steps {logged}; {self.last(done)[:150]}",
                 agree and self.short(done))  # fmt: skip
-    from sphere_jax.data.formats import safe_pickle
+    from sphere_jax.io import safe_pickle
 
     label = os.path.join(self.tmp, "nan_root")
     shutil.copytree(self.root, label)

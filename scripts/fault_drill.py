@@ -3,7 +3,7 @@
   python scripts/fault_drill.py [--keep DIR]       # CPU, a few minutes; exit 0 iff all handled
 
 Every fault is driven through a public entry point (train.py, evaluate.py,
-`python -m sphere_jax.data.build_records`, Predictor, the readers, RANSAC) on a copy of a tiny
+`python -m sphere_jax.cli.build_records`, Predictor, the readers, RANSAC) on a copy of a tiny
 trained workdir, and judged on three things: the outcome, whether it was handled clearly (a
 short message naming the file, key or argument at fault, or a documented finite answer), and
 whether anything was lost (a workdir file changed by a failed command, a damaged checkpoint
@@ -48,12 +48,12 @@ import os, sys
 
 if __name__ == "__main__":  # grain's spawned workers import this file too: nothing runs there
   sys.path[:0] = [{repo!r}, os.path.join({repo!r}, "scripts")]
-  from absl import app
   import fault_injection
-  import train
+  from sphere_jax.cli import train
 
   fault_injection.inject(sys.argv.pop(1))
-  app.run(train.main, argv=[os.path.join({repo!r}, "train.py"), *sys.argv[1:]])
+  sys.argv[0] = os.path.join({repo!r}, "train.py")
+  train.main()
 '''
 
 
@@ -121,7 +121,7 @@ class Drill(FaultCases):
   def setup(self):
     self.root = os.path.join(self.tmp, "synthetic")
     subprocess.run(
-      [sys.executable, "-m", "sphere_jax.data.synthetic", "--out", self.root, "--train", "8",
+      [sys.executable, "-m", "sphere_jax.cli.synthetic", "--out", self.root, "--train", "8",
        "--test", "4", "--seed", "0", "--workers", "1", "--train_models", "2", "--val_models",
        "2"], check=True, capture_output=True, env=self.env, cwd=REPO,
     )  # fmt: skip

@@ -45,7 +45,7 @@ def quiet_logs() -> None:
   previous = sys.unraisablehook
 
   def hook(unraisable):
-    checkpoint = sys.modules.get("sphere_jax.checkpoint_reading")  # loaded by any orbax use
+    checkpoint = sys.modules.get("sphere_jax.io.checkpoint_reading")  # loaded by any orbax use
     if checkpoint is None or not checkpoint.is_orbax_leftover(unraisable):
       previous(unraisable)
 

@@ -32,7 +32,7 @@ from sphere_jax.registry import Registry
 
 LossFn = Callable[[jax.Array, jax.Array], jax.Array]
 
-_REGISTRY: Registry[LossFn] = Registry("loss (config.loss.name)")
+_REGISTRY: Registry[LossFn] = Registry("loss", field="loss.name", decorator="losses.register")
 
 
 def register(name: str) -> Callable[[LossFn], LossFn]:

@@ -255,7 +255,7 @@ def _write_results(root, truth):
 def _generator_missing():
   """Why the synthetic generator cannot run ('' if it can)."""
   try:
-    if importlib.util.find_spec("sphere_jax.data.synthetic.__main__") is None:
+    if importlib.util.find_spec("sphere_jax.cli.synthetic") is None:
       return "synthetic generator not written yet"
   except Exception as e:  # the package exists but does not import (yet)
     return f"synthetic generator does not import: {e!r}"
@@ -267,7 +267,7 @@ GENERATOR_MISSING = _generator_missing()
 
 def run_synthetic_generator(root):
   """Two train images and one test image from the synthetic generator's command line."""
-  command = [sys.executable, "-m", "sphere_jax.data.synthetic", "--out", root, "--train", "2"]
+  command = [sys.executable, "-m", "sphere_jax.cli.synthetic", "--out", root, "--train", "2"]
   command += ["--test", "1", "--workers", "1", "--train_models", "1", "--val_models", "1"]
   run = subprocess.run(command, capture_output=True, text=True)
   assert run.returncode == 0, run.stderr

@@ -5,7 +5,7 @@ import os
 
 import pytest
 
-from sphere_jax import atomic_write
+from sphere_jax.io import atomic_write
 
 
 def test_write_atomic_keeps_the_old_file_when_writing_fails(tmp_path):

@@ -30,12 +30,15 @@ COMMANDS = [
   ["train.py"],
   ["evaluate.py"],
   ["predict.py"],
-  ["-m", "sphere_jax.data.synthetic"],
-  ["-m", "sphere_jax.data.prepare"],
-  ["-m", "sphere_jax.data.build_records"],
-  ["-m", "sphere_jax.models.summary"],
-  ["-m", "sphere_jax.study"],
-  ["-m", "sphere_jax.export"],
+  ["-m", "sphere_jax.cli.synthetic"],
+  ["-m", "sphere_jax.cli.prepare"],
+  ["-m", "sphere_jax.cli.build_records"],
+  ["-m", "sphere_jax.cli.summary"],
+  ["-m", "sphere_jax.cli.study"],
+  ["-m", "sphere_jax.cli.export"],
+  ["-m", "sphere_jax.cli.config"],
+  ["-m", "sphere_jax.cli.dinov2_check"],
+  ["-m", "sphere_jax.config"],
   ["benchmarks/bench.py"],
   ["benchmarks/bench_pipeline.py"],
   ["benchmarks/bench_synthetic.py"],
@@ -89,7 +92,7 @@ def test_every_command_has_a_short_help_with_every_flag_explained():
 
 
 def test_a_bad_flag_value_is_one_line_naming_the_flag(tmp_path):
-  done = _python("-m", "sphere_jax.data.synthetic", "--out", str(tmp_path / "d"),
+  done = _python("-m", "sphere_jax.cli.synthetic", "--out", str(tmp_path / "d"),
                  "--difficulty=easy", cwd=train_worker.REPO_ROOT, timeout=120)  # fmt: skip
   assert done.returncode == 2 and done.stdout == ""
   assert done.stderr.strip().splitlines() == [
@@ -97,7 +100,7 @@ def test_a_bad_flag_value_is_one_line_naming_the_flag(tmp_path):
   ]
   assert not os.path.exists(tmp_path / "d")
   # The old argparse spelling is refused by name, not taken for something else.
-  done = _python("-m", "sphere_jax.data.synthetic", "--out", str(tmp_path / "d"),
+  done = _python("-m", "sphere_jax.cli.synthetic", "--out", str(tmp_path / "d"),
                  "--train-models", "1", cwd=train_worker.REPO_ROOT, timeout=120)  # fmt: skip
   assert done.returncode == 2
   assert done.stderr.strip() == (
@@ -115,7 +118,7 @@ def test_config_overrides_reach_a_module_tool_from_the_shell():
   from sphere_jax.config import load_config_file
   from sphere_jax.models import summary
 
-  done = _python("-m", "sphere_jax.models.summary", "--config", "configs/synthetic.py",
+  done = _python("-m", "sphere_jax.cli.summary", "--config", "configs/synthetic.py",
                  "--config.model.num_layers=0", "--config.model.width=32",
                  cwd=train_worker.REPO_ROOT, timeout=300)  # fmt: skip
   assert done.returncode == 0, done.stderr
@@ -130,11 +133,11 @@ def test_config_overrides_reach_a_module_tool_from_the_shell():
 
 
 def test_synthetic_cli_defaults_make_the_default_configs_dataset():
-  """`python -m sphere_jax.data.synthetic --out data/synthetic` writes what `python train.py`
+  """`python -m sphere_jax.cli.synthetic --out data/synthetic` writes what `python train.py`
   generates and checks for (data.datasets compares num_train, num_test, seed, difficulty)."""
+  from sphere_jax.cli import synthetic as synthetic_cli
   from sphere_jax.config import load_config_file
-  from sphere_jax.data.synthetic import __main__ as synthetic_cli
-  from sphere_jax.data.synthetic import dataset
+  from sphere_jax.synthetic import dataset
 
   syn = load_config_file(os.path.join(train_worker.REPO_ROOT, "configs", "synthetic.py"))
   syn = syn.data.synthetic
@@ -187,8 +190,10 @@ def test_evaluate_checks_the_workdir_config_before_loading(tmp_path):
                  cwd=tmp_path, timeout=120)  # fmt: skip
   assert done.returncode == 1
   assert done.stderr.strip().splitlines()[0] == (  # the file at fault, then the field
-    f"error: {workdir / 'config.json'}: bad config: model.grid='cube': expected one of "
-    "healpix|equirectangular|super_fibonacci"
+    f"error: {workdir / 'config.json'}: model.grid='cube' is not registered (known: "
+    "healpix|equirectangular|super_fibonacci); a fork registers it with @grids.register('cube') "
+    "in a module of its own and lists that module in config.extensions (CONTRIBUTING.md, "
+    "'Extending'), so that every command imports it before reading model.grid"
   )
   assert sorted(os.listdir(workdir)) == ["config.json"]
 

@@ -51,15 +51,22 @@ def test_choices_match_the_modules_that_take_them():
   assert set(config_lib.CHOICES["model.image_features"]) == set(image_features.BACKBONES)
   assert set(config_lib.CHOICES["model.pos_embed_init"]) == set(encoder.POS_EMBED_INITS)
   assert set(config_lib.CHOICES["data.name"]) == set(datasets.NAMES)
-  from sphere_jax.data.synthetic import hard
   from sphere_jax.models import pointnet2
+  from sphere_jax.synthetic import hard
 
   for net in ("pointnet2", "tsnet"):
     assert config_lib.CHOICES[f"model.{net}.grouping"] == pointnet2.GROUPINGS
   assert config_lib.CHOICES["data.synthetic.difficulty"] == hard.DIFFICULTIES
   c = default_config()
   c.loss.name = "no_such_loss"
-  with pytest.raises(ConfigError, match=re.escape("|".join(losses.names()))):
+  validate(c)  # a registry name is checked where a command uses it, after its extensions
+  with pytest.raises(ConfigError, match=re.escape("|".join(losses.names()))) as error:
+    config_lib.check_registered(c)
+  assert "@losses.register('no_such_loss')" in str(error.value)  # how a fork adds it
+  assert "config.extensions" in str(error.value)
+  config_lib.check_registered(c, config_lib.extensions.MODEL_FIELDS)  # inference: no loss
+  c.loss.name = ""
+  with pytest.raises(ConfigError, match="loss.name=''"):
     validate(c)
 
 
@@ -75,6 +82,15 @@ def test_any_unknown_enum_value_names_its_key(key, value):
   node[rest[-1]] = value
   if value in choices:
     validate(c)
+    config_lib.check_registered(c)
+  elif key in config_lib.checks.REGISTRY_FIELDS:  # a fork's name: checked where it is used
+    if value:
+      validate(c)
+    else:
+      with pytest.raises(ConfigError, match=re.escape(f"{key}='': expected a name")):
+        validate(c)
+    with pytest.raises(ConfigError, match=re.escape(f"{key}={value!r} is not registered")):
+      config_lib.check_registered(c)
   else:
     with pytest.raises(ConfigError, match=re.escape(f"{key}={value!r}: expected one of ")):
       validate(c)
@@ -109,12 +125,15 @@ def test_unknown_fields_pass_and_missing_known_ones_are_skipped():
   del c["data"]
   assert config_lib.config_problems(c) == []
   c["model"]["grid"] = "cube"
-  problems = config_lib.config_problems(c)
+  assert config_lib.config_problems(c) == []  # a name: registered grids are checked on use
   # The built-in grids first; a fork's grid registered by another test in this process
   # (tests/test_contributing.py's icosahedron) may follow them.
-  assert len(problems) == 1 and problems[0].startswith(
-    "model.grid='cube': expected one of healpix|equirectangular|super_fibonacci"
-  ), problems
+  with pytest.raises(ConfigError) as error:
+    config_lib.check_registered(c, ("model.grid",))
+  assert str(error.value).startswith(
+    "model.grid='cube' is not registered (known: healpix|equirectangular|super_fibonacci"
+  ), error.value
+  assert "@grids.register('cube')" in str(error.value)
 
 
 def test_bools_are_not_numbers_and_numbers_are_not_bools():
@@ -189,13 +208,19 @@ def test_the_tiny_preset_and_a_switch_compose_and_name_the_workdir():
     ("layers=3", r"layers='3': expected one of 0\|2\|4\|6\|8"),
     ("rgb=no", r"rgb='no': expected one of true\|false"),
     ("size=huge", r"size='huge': expected one of tiny\|quick"),
-    ("grid=cube", r"model\.grid='cube': expected one of healpix"),  # a registry field
   ],
 )
 def test_a_bad_variant_arg_is_named(arg, message):
   path = os.path.join(REPO, "configs", "real275.py")
   with pytest.raises(ConfigError, match=message):
     config_lib.load_config_file(f"{path}:{arg}")
+
+
+def test_a_registry_switch_takes_a_forks_name_checked_where_it_is_used():
+  config = config_lib.load_config_file("real275:grid=cube")  # a built-in config by name
+  assert config.model.grid == "cube"
+  with pytest.raises(ConfigError, match=r"model\.grid='cube' is not registered \(known: healpix"):
+    config_lib.check_registered(config)
 
 
 def test_config_file_errors_name_the_file(tmp_path):

@@ -169,9 +169,10 @@ def test_config_check_accepts_the_registered_loss():
   c = config_lib.default_config()
   c.loss.name = "squared_l2"
   config_lib.validate(c)  # train.py checks the config before any work
+  config_lib.check_registered(c)  # and the names it uses, once its extensions are imported
   c.loss.name = "not_registered"
-  with pytest.raises(ValueError, match="loss.name"):
-    config_lib.validate(c)
+  with pytest.raises(ValueError, match="loss.name='not_registered' is not registered"):
+    config_lib.check_registered(c)
 
 
 @pytest.mark.parametrize(
@@ -185,9 +186,10 @@ def test_config_check_accepts_registered_grids_and_backbones(field, value, examp
   c = config_lib.default_config()
   c.model[field] = value
   config_lib.validate(c)
+  config_lib.check_registered(c)
   c.model[field] = "not_registered"
-  with pytest.raises(ValueError, match=f"model.{field}"):
-    config_lib.validate(c)
+  with pytest.raises(ValueError, match=f"model.{field}='not_registered' is not registered"):
+    config_lib.check_registered(c)
 
 
 # --- Add a grid ----------------------------------------------------------------------------

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from sphere_jax.models import checkpoint_import, dinov2
+from sphere_jax.models import dinov2, dinov2_weights
 
 FIXTURES = pathlib.Path(__file__).parent / "fixtures" / "dinov2"
 TINY = dict(embed_dim=32, depth=2, num_heads=2)
@@ -136,7 +136,7 @@ def test_bad_images_are_refused():
 )
 def test_checkpoint_that_does_not_fit_the_model_is_refused(shape, message):
   model = nnx.eval_shape(lambda: dinov2.DinoV2(**shape, rngs=nnx.Rngs(0)))
-  with pytest.raises(checkpoint_import.CheckpointError, match=message) as err:
+  with pytest.raises(dinov2_weights.CheckpointError, match=message) as err:
     dinov2.load_pretrained(model, FIXTURES / "vit_tiny.safetensors")
   assert "vit_tiny.safetensors" in str(err.value)
 

@@ -1,4 +1,4 @@
-"""Tests of `python -m sphere_jax.models.dinov2_check` on the official-code fixtures.
+"""Tests of `python -m sphere_jax.cli.dinov2_check` on the official-code fixtures.
 
 tests/fixtures/dinov2/reference.npz holds the patch tokens the official torch DINOv2 computed
 for its image with the random weights of vit_tiny.pth / vit_tiny.safetensors
@@ -11,7 +11,8 @@ import pathlib
 import numpy as np
 import pytest
 
-from sphere_jax.models import checkpoint_import, dinov2_check
+from sphere_jax.cli import dinov2_check as dinov2_check_cli
+from sphere_jax.models import dinov2_check, dinov2_weights
 
 FIXTURES = pathlib.Path(__file__).parent / "fixtures" / "dinov2"
 
@@ -29,7 +30,7 @@ def inputs(tmp_path_factory):
 
 
 def _run(capsys, *args):
-  status = dinov2_check.main(list(args))
+  status = dinov2_check_cli.main(list(args))
   return status, capsys.readouterr().out
 
 
@@ -60,7 +61,7 @@ def test_the_check_fails_on_a_perturbed_reference(capsys, inputs):
 
 
 def test_model_shape_is_read_off_the_weights():
-  weights = checkpoint_import.load_dinov2_weights(FIXTURES / "vit_tiny.pth")
+  weights = dinov2_weights.load_dinov2_weights(FIXTURES / "vit_tiny.pth")
   shape = dinov2_check.model_shape(weights, num_heads=2)
   assert shape == dict(
     embed_dim=32, depth=2, num_heads=2, patch_size=14, mlp_ratio=4.0, pos_grid=37
@@ -85,13 +86,13 @@ def test_bad_inputs_are_named(tmp_path, inputs):
   with pytest.raises(ValueError, match="float.npy: want \\(H, W, 3\\) uint8 RGB"):
     dinov2_check.read_image(str(tmp_path / "float.npy"))
   with pytest.raises(FileNotFoundError, match="no such file"):
-    dinov2_check.main([f"--checkpoint={tmp_path / 'missing.pth'}"])
+    dinov2_check_cli.main([f"--checkpoint={tmp_path / 'missing.pth'}"])
 
 
 def test_help_is_short_and_every_flag_says_what_it_is(capsys):
-  assert dinov2_check.main(["--help"]) == 0
+  assert dinov2_check_cli.main(["--help"]) == 0
   lines = capsys.readouterr().out.splitlines()
-  assert len(lines) <= 25 and lines[1].startswith("usage: python -m sphere_jax.models.dinov2_check")
+  assert len(lines) <= 25 and lines[1].startswith("usage: python -m sphere_jax.cli.dinov2_check")
   flag_lines = [line for line in lines if line.startswith("  --")]
   names = {line.split()[0].split("=")[0] for line in flag_lines}
   assert names == {"--checkpoint", "--reference", "--image", "--size", "--num_heads", "--tolerance"}

@@ -15,11 +15,13 @@ import pytest
 import train_worker
 from flax import nnx
 
-from sphere_jax import compile_cache, export, export_runtime, inference
+from sphere_jax import compile_cache, inference
 from sphere_jax.config import write_config
+from sphere_jax.cli import export as export_cli
+from sphere_jax.inference import export, export_runtime
 from sphere_jax.models import build, functional
 
-RUNTIME = os.path.join(train_worker.REPO_ROOT, "sphere_jax", "export_runtime.py")
+RUNTIME = os.path.join(train_worker.REPO_ROOT, "sphere_jax", "inference", "export_runtime.py")
 
 
 def _config():
@@ -158,7 +160,7 @@ def test_runtime_names_bad_inputs_and_files(exported, tmp_path):
 
 
 def test_export_cli_on_a_workdir(tmp_path, capsys):
-  """`python -m sphere_jax.export --workdir W --out F`: from a checkpoint written the way the
+  """`python -m sphere_jax.cli.export --workdir W --out F`: from a checkpoint written the way the
   training loop writes one (a TrainState under <step>/state)."""
   from sphere_jax.train import checkpoint as ckpt_lib
   from sphere_jax.train import state as state_lib
@@ -171,7 +173,7 @@ def test_export_cli_on_a_workdir(tmp_path, capsys):
   checkpointer.close()
   write_config(config, workdir)
   out = str(tmp_path / "m.jaxexport")
-  assert export.main(["--workdir", workdir, "--out", out, "--platforms", "cpu"]) == 0
+  assert export_cli.main(["--workdir", workdir, "--out", out, "--platforms", "cpu"]) == 0
   assert "m.jaxexport" in capsys.readouterr().out
   # The checkpoint's weights, in the function's argument order; not the optimizer's state.
   weights = jax.tree.leaves((state.params, state.frozen, state.batch_stats))
@@ -179,4 +181,8 @@ def test_export_cli_on_a_workdir(tmp_path, capsys):
   assert len(stored) == len(weights)
   for got, want in zip(stored, weights):
     np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
-  assert export.main(["--workdir", workdir, "--out", out, "--platforms", "gpu9"]) == 2
+  assert export_cli.main(["--workdir", workdir, "--out", out, "--platforms", "gpu9"]) == 2
+
+
+def test_the_command_line_lists_the_exporters_platforms():
+  assert export_cli.PLATFORMS == export.PLATFORMS  # repeated so --help imports no JAX

@@ -11,8 +11,7 @@ import train_worker
 from sphere_jax import inference
 from sphere_jax.data import datasets, eval_sampling
 from sphere_jax.data.formats import detections
-from sphere_jax.models import functional
-from sphere_jax.models.spherepose import model_grid
+from sphere_jax.models import build, functional
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +35,7 @@ def test_predictor_from_checkpoint_predicts_poses(base):
   class_ids = np.concatenate([image.class_ids, [0]])
   poses = predictor.predict(image.rgb, image.depth, image.intrinsics, masks, class_ids)
   assert len(poses) == len(masks) and poses[-1] is None
-  m = model_grid(predictor.config.model).num_cells
+  m = build.grid(predictor.config.model).num_cells
   for j, pose in enumerate(poses[:-1]):
     assert pose is not None, f"mask {j}"
     assert _is_rotation(pose.rotation)
@@ -107,7 +106,7 @@ def test_predict_plumbing_recovers_an_exact_pose(base, monkeypatch):
   config.eval.batch_size = 2  # 3 instances: two batches, the second padded
   q, r = np.linalg.qr(np.random.default_rng(1).normal(size=(3, 3)))
   r0 = q * np.sign(np.diag(r)) * np.sign(np.linalg.det(q * np.sign(np.diag(r))))  # in SO(3)
-  anchors = model_grid(config.model).anchors
+  anchors = build.grid(config.model).anchors
   monkeypatch.setattr(functional, "merge_model", lambda *args: _FakeModel(anchors, r0))
   predictor = inference.Predictor(config, None, {}, {}, {})
 
@@ -161,7 +160,7 @@ def test_predict_rejects_bad_images(base, monkeypatch):
 def _fake_predictor(base, monkeypatch):
   config = train_worker.tiny_config(train_worker.synthetic_root(base))
   config.eval.batch_size = 2
-  anchors = model_grid(config.model).anchors
+  anchors = build.grid(config.model).anchors
   monkeypatch.setattr(functional, "merge_model", lambda *a: _FakeModel(anchors, np.eye(3)))
   return inference.Predictor(config, None, {}, {}, {})
 

@@ -339,11 +339,10 @@ def test_cli_poses_equal_the_evaluation_runners(tmp_path_factory, tmp_path):
   RANSAC finds no inliers on some instances, where the fallback fit on all pairs is
   ill-conditioned enough to turn 1e-7 into a different rotation. Same shapes: same bits.
   """
-  from sphere_jax import export
   from sphere_jax.config import read_config
   from sphere_jax.data import datasets
   from sphere_jax.eval import runner
-  from sphere_jax.inference import Predictor
+  from sphere_jax.inference import Predictor, export
 
   base = str(tmp_path_factory.getbasetemp())
   workdir = train_worker.trained_workdir(base)

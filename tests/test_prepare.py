@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from nocs_fixture import GENERATOR_MISSING, build_nocs_fixture, run_synthetic_generator
 
+from sphere_jax.cli import prepare as prepare_cli
 from sphere_jax.data import prepare
 from sphere_jax.data.formats import nocs
 
@@ -88,7 +89,7 @@ def test_unreadable_image_is_a_named_skip(tmp_path):
   with open(bad, "wb") as f:
     f.write(b"\x89PNG broken")
   os.remove(os.path.join(root, "obj_models/camera_train.pkl"))  # sizes now unknown
-  main_rc = prepare.main(["--root", root, "--splits=camera_train", "--quiet"])
+  main_rc = prepare_cli.main(["--root", root, "--splits=camera_train", "--quiet"])
   assert main_rc == 0
   with open(os.path.join(root, "camera/train_list.txt")) as f:
     assert f.read() == ""  # 0000: no model sizes, 0001: corrupt, 0002: too large
@@ -104,12 +105,12 @@ def test_command_line_names_a_bad_split_in_one_line_and_writes_nothing(tmp_path,
   root = str(tmp_path)
   build_nocs_fixture(root)
   before = sorted(os.listdir(os.path.join(root, "camera")))
-  assert prepare.main(["--root", root, "--splits=camera_train,camera_tset"]) == 2
+  assert prepare_cli.main(["--root", root, "--splits=camera_train,camera_tset"]) == 2
   err = capsys.readouterr().err.strip().splitlines()
   assert len(err) == 1 and err[0].startswith("error: flag --splits=")
   assert "camera_train|camera_val|real_train|real_test" in err[0]
   # The old sub-command form is refused with a pointer to the flags, not silently run.
-  assert prepare.main(["nocs", "--root", root]) == 2
+  assert prepare_cli.main(["nocs", "--root", root]) == 2
   assert "unexpected arguments ['nocs']" in capsys.readouterr().err
   assert sorted(os.listdir(os.path.join(root, "camera"))) == before
 
@@ -138,3 +139,8 @@ def test_prepare_rebuilds_synthetic_labels(tmp_path):
       assert _rotation_error_degrees(label.rotations[i], gt.rotations[i]) < 0.5
       np.testing.assert_allclose(label.translations[i], gt.translations[i], atol=2e-3)
       np.testing.assert_allclose(label.scales[i], gt.scales[i], rtol=5e-3)
+
+
+def test_the_command_line_lists_the_libraries_splits():
+  assert prepare_cli.SPLITS == tuple(prepare.SPLITS)  # repeated so --help imports no OpenCV
+  assert prepare_cli.DEFAULT_SPLITS == prepare.DEFAULT_SPLITS

@@ -13,8 +13,8 @@ import pytest
 from sphere_jax.data import pipeline, records
 from sphere_jax.data import sample as sample_lib
 from sphere_jax.data.formats import nocs
-from sphere_jax.data.synthetic.dataset import generate
 from sphere_jax.data.types import InstanceRecord
+from sphere_jax.synthetic.dataset import generate
 
 
 @pytest.fixture(scope="module")
@@ -122,7 +122,7 @@ def test_readme_recipe_then_fingerprint_stops_stale_shards(dataset, tmp_path):
   out = str(tmp_path / "shards")
   # The recipe as the README writes it: the shards go into DIR itself ...
   done = subprocess.run(
-    [sys.executable, "-m", "sphere_jax.data.build_records", "--config", config_file, "--out", out],
+    [sys.executable, "-m", "sphere_jax.cli.build_records", "--config", config_file, "--out", out],
     capture_output=True, text=True, timeout=300,
   )  # fmt: skip
   assert done.returncode == 0, done.stderr
@@ -179,7 +179,7 @@ def test_build_records_takes_config_overrides(dataset, tmp_path, capsys):
   import json
   import os
 
-  from sphere_jax.data import build_records
+  from sphere_jax.cli import build_records
 
   png, _, _ = dataset
   elsewhere = str(tmp_path / "not_generated")  # the file's root; the override must win

@@ -15,8 +15,8 @@ import pytest
 import train_worker
 from flax import nnx
 
-from sphere_jax import checkpoint_reading
 from sphere_jax import config as config_lib
+from sphere_jax.io import checkpoint_reading
 from sphere_jax.models import functional
 from sphere_jax.train import loop, resume, shared_ts
 from sphere_jax.train import state as state_lib

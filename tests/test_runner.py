@@ -18,7 +18,7 @@ from configs import camera25, housecat6d, real275
 from sphere_jax.data import datasets
 from sphere_jax.eval import results_io, runner
 from sphere_jax.inference import PosePrediction
-from sphere_jax.models.spherepose import model_grid
+from sphere_jax.models import build
 
 
 class StubPredictor:
@@ -31,7 +31,7 @@ class StubPredictor:
 
   def predict_samples(self, samples):
     self.calls.append(len(samples))
-    b, m = len(samples), model_grid(self.config.model).num_cells
+    b, m = len(samples), build.grid(self.config.model).num_cells
     return PosePrediction(
       rotation=np.tile(np.eye(3, dtype=np.float32), (b, 1, 1)),
       translation=np.stack([s.points.mean(0) for s in samples]).astype(np.float32),

@@ -15,9 +15,10 @@ import zipfile
 import numpy as np
 import pytest
 
-from sphere_jax.data.formats import nocs, safe_pickle
-from sphere_jax.data.formats import torch_checkpoint as tc
+from sphere_jax.data.formats import nocs
 from sphere_jax.eval import results_io
+from sphere_jax.io import safe_pickle
+from sphere_jax.io import torch_pth as tc
 
 PROTOCOLS = range(pickle.HIGHEST_PROTOCOL + 1)  # 0..5
 

@@ -12,7 +12,7 @@ import pytest
 import train_worker
 
 from sphere_jax import inference
-from sphere_jax.predict import served_model
+from sphere_jax.inference import served_model
 
 
 def _refuse(*args, **kwargs):

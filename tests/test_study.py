@@ -289,7 +289,7 @@ def test_run_one_trains_resumes_and_skips_by_what_is_on_disk(tmp_path, monkeypat
 
 
 def test_cli_refuses_new_eval_splits_without_extend(tmp_path, capsys):
-  from sphere_jax.study import __main__ as cli
+  from sphere_jax.cli import study as cli
 
   out, base = str(tmp_path / "study"), _base_file(tmp_path)
   args = ["--config", base, "--out", out, "--vary", "loss=l1,l2", "--dry_run"]
@@ -308,7 +308,7 @@ def test_cli_refuses_new_eval_splits_without_extend(tmp_path, capsys):
 
 
 def test_cli_config_overrides_become_the_fixed_overrides_of_every_run(tmp_path, capsys):
-  from sphere_jax.study import __main__ as cli
+  from sphere_jax.cli import study as cli
 
   out, base = str(tmp_path / "study"), _base_file(tmp_path)
   args = ["--config", base, "--out", out, "--vary", "loss=l1,l2", "--seeds=2"]
@@ -337,7 +337,7 @@ def test_cli_config_overrides_become_the_fixed_overrides_of_every_run(tmp_path, 
 
 
 def _study(args, env, **kwargs):
-  return [sys.executable, "-m", "sphere_jax.study", *args], dict(
+  return [sys.executable, "-m", "sphere_jax.cli.study", *args], dict(
     env=env, cwd=train_worker.REPO_ROOT, **kwargs
   )
 

@@ -1,11 +1,12 @@
 """The parameter-table command prints the paper's component counts and consistent totals."""
 
+from sphere_jax.cli import summary as summary_cli
 from sphere_jax.models import summary
 
 
 def _table(capsys, argv) -> list[tuple[int, dict[str, int], str]]:
   """(L, counts by component, paper column) per printed row."""
-  assert summary.main(argv) == 0
+  assert summary_cli.main(argv) == 0
   header, _, *rows = capsys.readouterr().out.strip().splitlines()
   names = [c.strip() for c in header.strip("|").split("|")]
   table = []
@@ -66,3 +67,7 @@ def test_config_overrides_reach_the_model(capsys):
   assert counts["total"] - no_encoder["total"] == counts["encoder"] - no_encoder["encoder"]
   ((_, wide, _),) = _table(capsys, [*base, "--config.model.width=128"])
   assert wide["total"] > counts["total"]
+
+
+def test_the_command_line_knows_the_papers_depths_without_importing_jax():
+  assert summary_cli.PAPER_LAYERS == tuple(sorted(summary.PAPER_TOTAL_M))

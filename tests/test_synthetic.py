@@ -1,4 +1,4 @@
-"""Tests of the synthetic CAMERA25-layout generator (sphere_jax.data.synthetic), dataset level.
+"""Tests of the synthetic CAMERA25-layout generator (sphere_jax.synthetic), dataset level.
 
 Oracles: the NOCS loaders' own decoding (BGR -> RGB, /255, z -> 1 - z) and back-projection,
 an independent float64 Umeyama fit (what DPDN's CAMERA preprocessing does), and the files of a
@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from synthetic_files import MODELS, SEED, read_image_files
 
-from sphere_jax.data.synthetic import dataset, labels, raster, scene, shapes
+from sphere_jax.synthetic import dataset, labels, raster, scene, shapes
 
 FX, FY, CX, CY = 577.5, 577.5, 319.5, 239.5
 NUM_TRAIN, NUM_TEST = 4, 2

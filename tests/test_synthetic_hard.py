@@ -1,4 +1,4 @@
-"""Tests of the hard split (sphere_jax.data.synthetic.hard, --difficulty hard).
+"""Tests of the hard split (sphere_jax.synthetic.hard, --difficulty hard).
 
 Oracles: binomial / sample-std statistics of the depth corruption on hand-made depth maps,
 analytic grazing angles of a tilted plane, mask IoUs measured against the GT masks on disk, and
@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 from synthetic_files import SEED, read_image_files
 
-from sphere_jax.data.synthetic import __main__ as synthetic_cli
-from sphere_jax.data.synthetic import dataset, raster, scene, writer
-from sphere_jax.data.synthetic import hard as hard_lib
+from sphere_jax.cli import synthetic as synthetic_cli
+from sphere_jax.synthetic import dataset, raster, scene, writer
+from sphere_jax.synthetic import hard as hard_lib
 
 SMALL = raster.Camera(500.0, 500.0, 99.5, 99.5, 200, 200)
 QUIET = hard_lib.HARD._replace(  # one cause at a time: everything else off

@@ -1,4 +1,4 @@
-"""Tests of sphere_jax.data.synthetic.labels: the visible-pixel filter and mug-handle visibility.
+"""Tests of sphere_jax.synthetic.labels: the visible-pixel filter and mug-handle visibility.
 
 Oracle: hand-made frames with known counts of visible, handle and valid-depth pixels on either
 side of each threshold.
@@ -6,7 +6,7 @@ side of each threshold.
 
 import numpy as np
 
-from sphere_jax.data.synthetic import labels, render, shapes
+from sphere_jax.synthetic import labels, render, shapes
 
 
 def _fake_frame(mug_pixels, handle_pixels, valid_pixels):

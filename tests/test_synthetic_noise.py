@@ -1,4 +1,4 @@
-"""Tests of sphere_jax.data.synthetic.noise (the --depth_noise flag) through the scene sampler.
+"""Tests of sphere_jax.synthetic.noise (the --depth_noise flag) through the scene sampler.
 
 Oracle: the same frame rendered without noise; the noise changes depth only.
 """
@@ -6,7 +6,7 @@ Oracle: the same frame rendered without noise; the noise changes depth only.
 import numpy as np
 from synthetic_files import MODELS, SEED
 
-from sphere_jax.data.synthetic import scene
+from sphere_jax.synthetic import scene
 
 
 def test_depth_noise_keeps_the_scene_and_adds_holes():

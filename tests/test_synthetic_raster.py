@@ -1,4 +1,4 @@
-"""Tests of sphere_jax.data.synthetic.raster against brute-force per-pixel ray casting.
+"""Tests of sphere_jax.synthetic.raster against brute-force per-pixel ray casting.
 
 Oracles: ray-plane intersection and point-in-triangle tests per pixel in float64, and silhouettes
 filled by OpenCV's contour tracer (a closed model has no holes).
@@ -7,8 +7,8 @@ filled by OpenCV's contour tracer (a closed model has no holes).
 import cv2
 import numpy as np
 
-from sphere_jax.data.synthetic import raster, shapes
 from sphere_jax.geometry import rotations
+from sphere_jax.synthetic import raster, shapes
 
 
 def test_rasteriser_matches_brute_force_and_culling():

@@ -1,4 +1,4 @@
-"""Tests of sphere_jax.data.synthetic.shapes: canonical frames and per-model shape variation.
+"""Tests of sphere_jax.synthetic.shapes: canonical frames and per-model shape variation.
 
 Oracles: the mesh geometry measured directly (bounding boxes, part centroids, a least-squares
 plane through the laptop screen).
@@ -6,7 +6,7 @@ plane through the laptop screen).
 
 import numpy as np
 
-from sphere_jax.data.synthetic import shapes
+from sphere_jax.synthetic import shapes
 
 
 def _part_vertices(model, part):

@@ -57,7 +57,7 @@ def synthetic_root(base: str | None = None) -> str:
     [
       sys.executable,
       "-m",
-      "sphere_jax.data.synthetic",
+      "sphere_jax.synthetic",
       *("--out", root, "--train", str(NUM_TRAIN), "--test", str(NUM_TEST)),
       *("--seed", str(DATA_SEED), "--workers", "1", "--train_models", "2", "--val_models", "2"),
     ],
@@ -171,24 +171,25 @@ def trained_workdir(base: str) -> str:
 
 
 def _run_train(argv: list[str]) -> None:
-  from absl import app, flags
-
+  """train.py's command line as the shell runs it, after the worker's own two flags:
+  --slow_after=K (sleep before each step after the K-th) and --fail_writes (checkpoint and
+  curve writes fail)."""
   sys.path.insert(0, os.path.join(REPO_ROOT, "scripts"))
   import fault_injection  # scripts/fault_injection.py, shared with the fault drill
 
-  import train as train_cli  # the repository's train.py: defines --config/--workdir/--resume
+  from sphere_jax.cli import train as train_cli
 
-  slow_after = flags.DEFINE_integer("slow_after", None, "Sleep before each step after the K-th.")
-  fail_writes = flags.DEFINE_bool("fail_writes", False, "Checkpoint and curve writes fail.")
-
-  def main(args):
-    if fail_writes.value:
+  rest, args = [], iter(argv)
+  for arg in args:
+    if arg == "--slow_after" or arg.startswith("--slow_after="):
+      after = arg.split("=", 1)[1] if "=" in arg else next(args)
+      fault_injection.slow_batches(after=int(after), seconds=2.0)
+    elif arg == "--fail_writes":
       fault_injection.break_writes()
-    if slow_after.value is not None:
-      fault_injection.slow_batches(after=slow_after.value, seconds=2.0)
-    train_cli.main(args)
-
-  app.run(main, argv=[os.path.join(REPO_ROOT, "train.py"), *argv])
+    else:
+      rest.append(arg)
+  sys.argv = [os.path.join(REPO_ROOT, "train.py"), *rest]
+  train_cli.main()
 
 
 def _run_distributed(

@@ -10,6 +10,7 @@
 CHOICES = {
   "model.dtype": ("float32", "bfloat16"),
   "model.grid": ("healpix", "equirectangular", "super_fibonacci"),
+  "loss.name": ("l1", "smooth_l1", "hyperbolic_l1", "l2", "hyperbolic_l2"),  # losses.py
   "model.point_backbone": ("colorpointnet2", "pointnet2", "hp_ppf", "none"),
   "model.image_features": ("dinov2", "resnet18", "none"),
   "model.attention": ("softmax", "chunked", "linear"),
@@ -54,24 +55,12 @@ _BOOLS += ["model.dinov2.allow_random"]
 _STRINGS += ["data.test_results", "train.ts_from"]
 
 
-def _grid_names() -> tuple[str, ...]:
-  from sphere_jax.geometry import grids
-
-  return grids.names()
-
-
-def _image_backbone_names() -> tuple[str, ...]:
-  from sphere_jax.models import image_features
-
-  return image_features.backbone_names()
-
-
-# Choices that research forks extend through a registry (`grids.register`,
-# `image_features.register_image_backbone`): a name outside CHOICES is looked up there, so only a
-# fork's name imports the model code.
-_REGISTRIES = {"model.grid": _grid_names, "model.image_features": _image_backbone_names}
-# Fields a fork's registered name may take (`losses.register` for the loss).
-REGISTRY_FIELDS = (*_REGISTRIES, "loss.name")
+# Choices that research forks extend through a registry (`losses.register`, `grids.register`,
+# `image_features.register_image_backbone`): config_problems asks only for a non-empty string;
+# a name outside CHOICES is checked against the registry where a command uses it
+# (extensions.check_registered), after the workdir's extension modules are imported, so
+# checking a config imports no model code and inference never asks for the loss.
+REGISTRY_FIELDS = ("loss.name", "model.grid", "model.image_features")
 
 
 class ConfigError(ValueError):
@@ -119,22 +108,12 @@ def config_problems(config) -> list[str]:
       problems.append(f"{path}={value!r}: expected {expected}")
 
   for path, choices in CHOICES.items():
-    if path in _REGISTRIES:
-      continue
-    check(path, lambda v, c=choices: isinstance(v, str) and v in c, "one of " + "|".join(choices))
-  for path, registry_names in _REGISTRIES.items():
-    value = _get(config, path)
-    if value is _MISSING or (isinstance(value, str) and value in CHOICES[path]):
-      continue  # a built-in name: no registry import needed
-    known = registry_names()  # a fork's registered grid or backbone counts
-    if not (isinstance(value, str) and value in known):
-      problems.append(f"{path}={value!r}: expected one of {'|'.join(known)}")
-  loss = _get(config, "loss.name")
-  if loss is not _MISSING:
-    from sphere_jax import losses  # the registry: a fork's @losses.register names count
-
-    if loss not in losses.names():
-      problems.append(f"loss.name={loss!r}: expected one of {'|'.join(losses.names())}")
+    if path in REGISTRY_FIELDS:
+      check(path, lambda v: isinstance(v, str) and bool(v), "a name (" + "|".join(choices) + ")")
+    else:
+      check(path, lambda v, c=choices: isinstance(v, str) and v in c, "one of " + "|".join(choices))
+  check("extensions", lambda v: isinstance(v, (tuple, list)) and all(isinstance(n, str) for n in v),
+        "a tuple of module names")  # fmt: skip
   for path in _POSITIVE_INTS:
     check(path, lambda v: _is_int(v) and v > 0, "a positive integer")
   for path in _NON_NEGATIVE_INTS:

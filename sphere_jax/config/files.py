@@ -16,8 +16,10 @@ import os
 
 import ml_collections
 
-from sphere_jax import atomic_write
-from sphere_jax.config import checks, schema
+from sphere_jax import command_line
+from sphere_jax.config import checks, extensions, schema
+from sphere_jax.config import overrides as overrides_lib
+from sphere_jax.io import atomic_write
 
 CONFIG_JSON = "config.json"
 
@@ -49,14 +51,15 @@ def split_spec(spec: str) -> tuple[str, str | None]:
 
 
 def load_config_file(spec: str) -> ml_collections.ConfigDict:
-  """The validated config of `path[:arg]`: `get_config(arg)` of the file, as `--config` takes.
+  """The validated config of `path[:arg]` (or a built-in `name[:arg]`): `get_config(arg)` of
+  the file, as `--config` takes; its `extensions` are imported before it is checked.
 
   Raises:
     ConfigFileError: the file is missing, is not Python, has no `get_config`, its
       `get_config` takes no arg but one was given, or it returns no ConfigDict.
     ConfigError: a bad value (or a bad arg), every one named.
   """
-  path, arg = split_spec(spec)
+  path, arg = split_spec(command_line.resolve_config_spec(spec))
   if not os.path.isfile(path):
     raise ConfigFileError(f"config file {path!r}: no such file")
   module_spec = importlib.util.spec_from_file_location("_sphere_jax_config_file", path)
@@ -78,6 +81,7 @@ def load_config_file(spec: str) -> ml_collections.ConfigDict:
       f"config file {path!r}: get_config() returned {type(config).__name__}, not a ConfigDict"
     )
   config = migrate(config)
+  extensions.import_extensions(config, where=f"config file {path!r}")
   checks.validate(config)
   return config
 
@@ -88,11 +92,13 @@ def write_config(config: ml_collections.ConfigDict, workdir: str) -> str:
   return atomic_write.write_text(path, config.to_json_best_effort(indent=2, sort_keys=True))
 
 
-def read_config(workdir: str) -> ml_collections.ConfigDict:
+def read_config(workdir: str, overrides=()) -> ml_collections.ConfigDict:
   """The validated config a workdir was trained with, migrated to the current schema.
 
   Fields added to the schema after the run was written read as `LEGACY_VALUES` where the
-  older code built something else than today's default, else as the schema default.
+  older code built something else than today's default, else as the schema default. Its
+  `extensions` are imported first; `overrides` ('a.b=V' texts, a command's `--config.a.b=V`)
+  are then laid over it, each parsed as the type of the field it replaces.
 
   Raises:
     FileNotFoundError: no config.json in `workdir`.
@@ -110,10 +116,19 @@ def read_config(workdir: str) -> ml_collections.ConfigDict:
   if not isinstance(saved, dict):
     raise ConfigFileError(f"{path}: expected a JSON object, found {type(saved).__name__}")
   config = migrate(saved)
+  extensions.import_extensions(config, where=path)
+  pairs = []
+  for text in overrides:
+    key, sep, value = text.partition("=")
+    if not sep:
+      raise checks.ConfigError(f"--config.{text}: expected --config.a.b=V")
+    pairs.append((key, value))
+  config = overrides_lib.apply(config, pairs)
   try:
     checks.validate(config)
   except checks.ConfigError as e:
-    raise checks.ConfigError(f"{path}: {e}") from None
+    where = path + (" with the command line's --config overrides" if pairs else "")
+    raise checks.ConfigError(f"{where}: {e}") from None
   return config
 
 

@@ -128,6 +128,9 @@ def default_config() -> ml_collections.ConfigDict:
   c = ml_collections.ConfigDict()
   c.seed = 1
   c.workdir = "workdirs/default"
+  # Modules a fork's registered loss / grid / image backbone come from, imported by every
+  # command before it reads the config (config/extensions.py); train.py records them itself.
+  c.extensions = ()
   c.model = model_config()
 
   c.data = ml_collections.ConfigDict()
@@ -155,7 +158,7 @@ def default_config() -> ml_collections.ConfigDict:
   c.data.synthetic.num_test = 100
   c.data.synthetic.seed = 0
   c.data.synthetic.depth_noise = False
-  # standard | hard (`python -m sphere_jax.data.synthetic --difficulty`): the hard split adds
+  # standard | hard (`python -m sphere_jax.cli.synthetic --difficulty`): the hard split adds
   # occluders, sensor-like depth and imperfect detection masks (data/synthetic/hard.py), and is
   # generated under its own root.
   c.data.synthetic.difficulty = "standard"

@@ -44,7 +44,7 @@ def prepare_images(config: ml_collections.ConfigDict) -> None:
   A finished generation leaves `synthetic_info.json`; a folder without it (an interrupted run)
   is generated again. A finished folder of other sizes or another difficulty is an error,
   never overwritten: the hard split (`data.synthetic.difficulty='hard'`) lives under its own
-  root, as `python -m sphere_jax.data.synthetic --difficulty hard --out ...` writes it.
+  root, as `python -m sphere_jax.cli.synthetic --difficulty hard --out ...` writes it.
   """
   if _check_name(config) != "synthetic":
     if not os.path.isdir(config.data.root):
@@ -72,7 +72,7 @@ def prepare_images(config: ml_collections.ConfigDict) -> None:
   command = [
     sys.executable,
     "-m",
-    "sphere_jax.data.synthetic",
+    "sphere_jax.cli.synthetic",
     "--out",
     config.data.root,
     "--train",

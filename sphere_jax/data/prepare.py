@@ -1,6 +1,6 @@
 """Derives the `*_label.pkl` and list files the NOCS readers need from the official downloads.
 
-    python -m sphere_jax.data.prepare --root=DIR \
+    python -m sphere_jax.cli.prepare --root=DIR \
         [--splits=camera_train,camera_val,real_train,real_test] [--seed=0] [--workers=4]
 
 For each split it reads (or, when missing, writes) `<source>/<split>_list_all.txt`, then for
@@ -35,18 +35,16 @@ import functools
 import glob
 import multiprocessing
 import os
-import sys
 from typing import NamedTuple
 
 import cv2
 import numpy as np
-import tqdm
-from absl import flags
 
-from sphere_jax import command_line
+from sphere_jax import progress as progress_lib
 from sphere_jax.data import label_fit
-from sphere_jax.data.formats import images, nocs, safe_pickle
+from sphere_jax.data.formats import images, nocs
 from sphere_jax.data.skips import SkipLog
+from sphere_jax.io import safe_pickle
 
 SPLITS = {
   "camera_train": ("camera", "train"),
@@ -242,8 +240,8 @@ def prepare_split(
     else _InProcess() as pool
   ):
     results = pool.map(annotate_image, tasks, chunksize=16)
-    for task, (label, skipped) in tqdm.tqdm(
-      zip(tasks, results), total=len(tasks), desc=name, disable=not progress
+    for task, (label, skipped) in progress_lib.track(
+      zip(tasks, results), total=len(tasks), desc=name, unit="image", enabled=progress
     ):
       for reason, path in skipped:
         skips.add(reason, path)
@@ -268,47 +266,3 @@ class _InProcess:
   def map(self, fn, iterable, chunksize=1):
     del chunksize
     return map(fn, iterable)
-
-
-USAGE = """\
-Derives the *_label.pkl and list files the NOCS readers need, in place under --root.
-usage: python -m sphere_jax.data.prepare --root=DIR [--splits=camera_train,real_train]"""
-
-
-def define_flags(fv: flags.FlagValues, argv: list[str] | None = None) -> None:
-  del argv  # no config flag
-  flags.DEFINE_string("root", None, "folder holding camera/, real/, obj_models/ (required)",
-                      flag_values=fv)  # fmt: skip
-  flags.DEFINE_enum("dataset", "nocs", ["nocs"], "the dataset: CAMERA25 / REAL275", flag_values=fv)
-  flags.DEFINE_list(
-    "splits", list(DEFAULT_SPLITS), f"comma list of {'|'.join(SPLITS)}", flag_values=fv
-  )
-  flags.DEFINE_integer("seed", 0, "RANSAC seed", 0, flag_values=fv)
-  flags.DEFINE_integer("workers", 1, "processes (1: this process)", 1, flag_values=fv)
-  flags.DEFINE_bool("quiet", False, "no progress bar", flag_values=fv)
-  flags.mark_flag_as_required("root", flag_values=fv)
-  flags.register_validator(
-    "splits",
-    lambda names: bool(names) and set(names) <= set(SPLITS),
-    f"expected a comma list of {'|'.join(SPLITS)}",
-    flag_values=fv,
-  )
-
-
-def prepare_from_flags(fv: flags.FlagValues) -> int:
-  for name in fv.splits:
-    summary = prepare_split(fv.root, name, fv.seed, fv.workers, not fv.quiet)
-    print(
-      f"{name}: {summary.labelled}/{summary.images} images labelled, "
-      f"{summary.instances} instances; skipped:\n{summary.skips.summary()}"
-    )
-  return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-  """`python -m sphere_jax.data.prepare` (argv None) or the same flags from Python."""
-  return command_line.run(USAGE, define_flags, prepare_from_flags, argv)
-
-
-if __name__ == "__main__":
-  sys.exit(main())

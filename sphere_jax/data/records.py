@@ -34,7 +34,7 @@ as they are now and names what changed; `sphere_jax.data.datasets.prepare` stops
 
 Written with (the CLI lives in `sphere_jax.data.build_records`, which knows the datasets):
 
-  python -m sphere_jax.data.build_records --config configs/synthetic.py --out data/synthetic_records
+  python -m sphere_jax.cli.build_records --config configs/synthetic.py --out data/synthetic_records
 """
 
 import hashlib
@@ -293,7 +293,7 @@ class RecordSource:
     if not os.path.isfile(info_path):
       raise FileNotFoundError(
         f"{info_path} not found: write the records with "
-        "`python -m sphere_jax.data.build_records`"
+        "`python -m sphere_jax.cli.build_records`"
       )
     with open(info_path) as f:
       self.info = json.load(f)

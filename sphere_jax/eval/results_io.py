@@ -15,8 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from sphere_jax.data.formats import safe_pickle
 from sphere_jax.eval import nocs_metrics, result_dicts
+from sphere_jax.io import safe_pickle
 
 
 def load_results(folder: str) -> list[dict[str, Any]]:

@@ -19,15 +19,14 @@ import pickle
 from typing import NamedTuple
 
 import numpy as np
-from tqdm import tqdm
 
-from sphere_jax import atomic_write
+from sphere_jax import progress as progress_lib
 from sphere_jax.data import eval_sampling
 from sphere_jax.data.formats import detections
 from sphere_jax.geometry import rotations as geometry_rotations
 from sphere_jax.inference import Predictor, pose_matrices
+from sphere_jax.io import atomic_write
 from sphere_jax.models.nocs_frame import nocs_targets
-from sphere_jax.models.spherepose import model_grid
 
 
 class RunStats(NamedTuple):
@@ -109,7 +108,7 @@ def write_results(
       offset += k
     samples, pending = [], []
 
-  for i in tqdm(range(num), disable=not progress, desc="predict", dynamic_ncols=True):
+  for i in progress_lib.track(range(num), desc="predict", unit="image", enabled=progress):
     image = source[i]
     keep = np.zeros(len(image.class_ids), bool)
     for j in np.flatnonzero(image.valid):
@@ -135,7 +134,7 @@ def write_results(
 
 def _gt_nocs(predictor: Predictor, rotations: np.ndarray, symmetric: np.ndarray) -> np.ndarray:
   """O_gt = R^T A per instance, symmetric rotations canonicalised as in training."""
-  anchors = model_grid(predictor.config.model).anchors
+  anchors = predictor.anchors
   rots = [
     geometry_rotations.canonicalize_y_symmetric(r) if sym else r
     for r, sym in zip(rotations, symmetric)

@@ -218,7 +218,9 @@ def voronoi_grid(name: str, anchors) -> SphericalGrid:
 
 # name -> factory(**get's keyword arguments) -> SphericalGrid; the built-ins first, then the
 # grids research forks add with `register`.
-_GRIDS: Registry[Callable[..., SphericalGrid]] = Registry("grid (config.model.grid)")
+_GRIDS: Registry[Callable[..., SphericalGrid]] = Registry(
+  "grid", field="model.grid", decorator="grids.register"
+)
 
 
 def register(name: str):

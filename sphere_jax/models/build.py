@@ -14,10 +14,10 @@ import jax.numpy as jnp
 import ml_collections
 from flax import nnx
 
-from sphere_jax.geometry import pointops
+from sphere_jax.geometry import grids, pointops
 from sphere_jax.models import image_features
 from sphere_jax.models.pointnet2 import PointNet2MSG
-from sphere_jax.models.spherepose import PoseModel, SpherePose
+from sphere_jax.models.spherepose import PoseModel, SpherePose, grid_for, grid_key
 from sphere_jax.models.tsnet import TSNet
 
 _DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
@@ -29,6 +29,11 @@ _POINT_BACKBONES = {
   "none": (False, False),
 }
 _PER_CLASS_HEAD = {"shared": False, "per_class": True}
+
+
+def grid(m: ml_collections.ConfigDict) -> grids.SphericalGrid:
+  """The spherical grid of `config.model` (its anchors are the NOCS targets' A), cached."""
+  return grid_for(*grid_key(m))
 
 
 def _pick(table: dict, m: ml_collections.ConfigDict, key: str):

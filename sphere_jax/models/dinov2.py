@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from sphere_jax.models import checkpoint_import
+from sphere_jax.models import dinov2_weights
 
 LAYERNORM_EPS = 1e-6  # official norm_layer = partial(nn.LayerNorm, eps=1e-6)
 BICUBIC_A = -0.75  # torch's cubic convolution constant
@@ -273,16 +273,16 @@ def load_pretrained(model: DinoV2, path: str | os.PathLike) -> None:
     path: `dinov2_vits14_pretrain.pth` or `facebook/dinov2-small` `model.safetensors`.
 
   Raises:
-    checkpoint_import.CheckpointError: naming the file and every missing, unexpected or
+    dinov2_weights.CheckpointError: naming the file and every missing, unexpected or
       mis-shaped parameter (with its official checkpoint key).
   """
   path = os.fspath(path)
-  weights = checkpoint_import.load_dinov2_weights(path)
+  weights = dinov2_weights.load_dinov2_weights(path)
   state = nnx.state(model, nnx.Param)
   expected = {p: v.shape for p, v in nnx.to_flat_state(state)}
 
   def name(p):
-    return f"'{checkpoint_import.official_key(p)}' ({'/'.join(map(str, p))})"
+    return f"'{dinov2_weights.official_key(p)}' ({'/'.join(map(str, p))})"
 
   problems = [f"missing {name(p)}" for p in expected if p not in weights]
   problems += [f"unexpected {name(p)}" for p in weights if p not in expected]
@@ -292,7 +292,7 @@ def load_pretrained(model: DinoV2, path: str | os.PathLike) -> None:
     if p in weights and weights[p].shape != tuple(shape)
   ]
   if problems:
-    raise checkpoint_import.CheckpointError(
+    raise dinov2_weights.CheckpointError(
       f"{path} does not fit DinoV2(depth={len(model.blocks)}, "
       f"embed_dim={model.norm.scale.shape[0]}, pos_grid={model.pos_grid}): " + "; ".join(problems)
     )

@@ -1,7 +1,7 @@
 """Checks a DINOv2 weight file through the project's reader: token checksum, and a comparison.
 
-  python -m sphere_jax.models.dinov2_check --checkpoint weights/dinov2_vits14_pretrain.pth
-  python -m sphere_jax.models.dinov2_check --checkpoint model.safetensors --reference tokens.npy
+  python -m sphere_jax.cli.dinov2_check --checkpoint weights/dinov2_vits14_pretrain.pth
+  python -m sphere_jax.cli.dinov2_check --checkpoint model.safetensors --reference tokens.npy
 
 The file (torch-hub `.pth` or Hugging Face `model.safetensors`) is read by the same code
 training uses (`dinov2.load_pretrained`); the model's shape is read off the weights. The input
@@ -13,17 +13,8 @@ difference relative to the reference's largest magnitude: exit status 0 within `
 1 beyond it.
 """
 
-import os
-import sys
-
 import numpy as np
-from absl import flags
 
-from sphere_jax import command_line
-
-USAGE = """\
-Loads a DINOv2 checkpoint through the project's reader, prints the token checksum of a fixed input.
-usage: python -m sphere_jax.models.dinov2_check --checkpoint FILE [--reference tokens.npy]"""
 IMAGENET_MEAN = (0.485, 0.456, 0.406)  # torchvision's Normalize, as image_features uses
 IMAGENET_STD = (0.229, 0.224, 0.225)
 HEAD_DIM = 64  # every DINOv2 ViT (S/14: 384 = 6 x 64, B: 12 x 64, L: 16 x 64)
@@ -79,9 +70,9 @@ def patch_tokens(checkpoint: str, image: np.ndarray, num_heads: int | None = Non
   import jax.numpy as jnp
   from flax import nnx
 
-  from sphere_jax.models import checkpoint_import, dinov2
+  from sphere_jax.models import dinov2, dinov2_weights
 
-  shape = model_shape(checkpoint_import.load_dinov2_weights(checkpoint), num_heads)
+  shape = model_shape(dinov2_weights.load_dinov2_weights(checkpoint), num_heads)
   model = nnx.eval_shape(lambda: dinov2.DinoV2(**shape, rngs=nnx.Rngs(0)))
   dinov2.load_pretrained(model, checkpoint)  # every parameter replaced, shapes checked
   x = (image[None] / 255.0 - np.array(IMAGENET_MEAN)) / np.array(IMAGENET_STD)
@@ -102,62 +93,3 @@ def compare(tokens: np.ndarray, reference: np.ndarray) -> float:
     )
   ref = ref.reshape(ours.shape)
   return float(np.abs(ours - ref).max() / np.abs(ref).max())
-
-
-def _define(fv: flags.FlagValues, argv) -> None:
-  del argv
-  flags.DEFINE_string(
-    "checkpoint", None, "dinov2_vits14_pretrain.pth or model.safetensors.", flag_values=fv
-  )
-  flags.DEFINE_string(
-    "reference",
-    None,
-    "tokens.npy from the official torch model for the same input.",
-    flag_values=fv,
-  )
-  flags.DEFINE_string(
-    "image",
-    None,
-    "Input .npy (H, W, 3) uint8 or image file (default: the fixed pattern).",
-    flag_values=fv,
-  )
-  flags.DEFINE_integer("size", 224, "Side of the fixed pattern (a multiple of 14).", flag_values=fv)
-  flags.DEFINE_integer("num_heads", None, "Attention heads (default: width / 64).", flag_values=fv)
-  flags.DEFINE_float(
-    "tolerance", 1e-3, "Largest relative difference from --reference that passes.", flag_values=fv
-  )
-
-
-def _check(fv: flags.FlagValues) -> int:
-  if not fv.checkpoint:
-    raise ValueError("--checkpoint FILE is required (see --help)")
-  if not os.path.isfile(fv.checkpoint):
-    raise FileNotFoundError(f"--checkpoint {fv.checkpoint}: no such file")
-  image = read_image(fv.image) if fv.image else pattern_image(fv.size)
-  tokens = patch_tokens(fv.checkpoint, image, fv.num_heads)
-  flat = tokens.astype(np.float64)
-  print(f"loaded {fv.checkpoint} through sphere_jax.models.checkpoint_import")
-  print(f"input {image.shape} uint8 {'from ' + fv.image if fv.image else 'pattern_image()'}")
-  print(
-    f"tokens {tokens.shape} {tokens.dtype}: checksum sum {flat.sum():.6g}, "
-    f"sum |x| {np.abs(flat).sum():.6g}, token[0, 0, 0, :4] {np.round(tokens[0, 0, 0, :4], 5)}"
-  )
-  if not fv.reference:
-    return 0
-  reference = np.load(fv.reference, allow_pickle=False)
-  error = compare(tokens, reference)
-  verdict = "OK" if error <= fv.tolerance else "MISMATCH"
-  print(
-    f"{verdict}: max |ours - reference| / max |reference| = {error:.3g} "
-    f"(tolerance {fv.tolerance:g}) against {fv.reference}"
-  )
-  return 0 if verdict == "OK" else 1
-
-
-def main(argv: list[str] | None = None) -> int:
-  """`python -m sphere_jax.models.dinov2_check` (argv None) or the same flags from Python."""
-  return command_line.run(USAGE, _define, _check, argv)
-
-
-if __name__ == "__main__":
-  sys.exit(main())

@@ -27,7 +27,9 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 BACKBONES = ("dinov2", "resnet18", "none")
 # name -> build(model_cfg, *, rngs) -> (module, D): the built-ins (`BACKBONES`, registered
 # below) first, then those research forks add with `register_image_backbone`.
-_BUILDERS: Registry = Registry("image backbone (config.model.image_features)")
+_BUILDERS: Registry = Registry(
+  "image backbone", field="model.image_features", decorator="image_features.register_image_backbone"
+)
 
 # The optimizer's parameter filter: everything except the frozen DINOv2. stop_gradient already
 # zeroes its gradients, but Adam/weight decay must not touch those weights at all.
@@ -224,6 +226,6 @@ def build_image_backbone(
 
   Raises:
     ValueError: for an unknown name, listing the choices.
-    checkpoint_import.CheckpointError: if the checkpoint does not fit the configured shape.
+    dinov2_weights.CheckpointError: if the checkpoint does not fit the configured shape.
   """
   return _BUILDERS.get(name)(model_cfg, rngs=rngs)

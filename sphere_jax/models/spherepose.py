@@ -49,10 +49,6 @@ def grid_key(cfg: ml_collections.ConfigDict) -> tuple:
   return (cfg.grid, cfg.nside, cfg.nest, tuple(cfg.equirect_shape), cfg.fibonacci_cells)
 
 
-def model_grid(cfg: ml_collections.ConfigDict) -> grids.SphericalGrid:
-  return grid_for(*grid_key(cfg))
-
-
 class SpherePose(nnx.Module):
   """The rotation network: normalised points -> per-anchor unit NOCS vectors.
 

@@ -1,34 +1,19 @@
 """Parameter table of a config's model, per component, against the paper's parameter/speed table.
 
-  python -m sphere_jax.models.summary                       # configs/real275.py, L = 2, 4, 6, 8
-  python -m sphere_jax.models.summary --config configs/synthetic.py --config.model.width=128
-
-Models are built abstractly (`nnx.eval_shape`), so this allocates and initialises nothing.
-The paper's totals grow by 0.4 M per two encoder layers, as ours do (198,272 per layer at
-C = 128), so the constant ~0.065 M by which ours fall short lies outside the encoder: in the
-heads the paper does not size (docs/fidelity.md, "Parameter totals").
+`python -m sphere_jax.cli.summary` prints it (sphere_jax/cli/summary.py). Models are built
+abstractly (`nnx.eval_shape`), so this allocates and initialises nothing. The paper's totals
+grow by 0.4 M per two encoder layers, as ours do (198,272 per layer at C = 128), so the
+constant ~0.065 M by which ours fall short lies outside the encoder: in the heads the paper does
+not size (docs/fidelity.md, "Parameter totals").
 """
 
-import os
-import sys
 from typing import TYPE_CHECKING
-
-from absl import flags
-from ml_collections import config_flags
-
-from sphere_jax import command_line
 
 if TYPE_CHECKING:
   from sphere_jax.models.spherepose import PoseModel
 
-USAGE = """\
-Prints the parameter count of a config's model per component (the paper config: its table too).
-usage: python -m sphere_jax.models.summary [--config=FILE[:ARG]] [--config.a.b=V] [--layers=2,4]"""
 # The paper's parameter/speed table: total parameters (M) by encoder depth.
 PAPER_TOTAL_M = {2: 25.7, 4: 26.1, 6: 26.5, 8: 26.9}
-PAPER_CONFIG = os.path.join(
-  os.path.dirname(os.path.abspath(__file__)), "..", "..", "configs", "real275.py"
-)
 
 
 def component_counts(model: "PoseModel") -> dict[str, int]:
@@ -52,17 +37,6 @@ def component_counts(model: "PoseModel") -> dict[str, int]:
   return counts
 
 
-def define_flags(fv: flags.FlagValues, argv: list[str] | None = None) -> None:
-  config_flags.DEFINE_config_file(
-    "config", PAPER_CONFIG, "config file; --config.a.b=V overrides a field",
-    flag_values=fv, sys_argv=argv,
-  )  # fmt: skip
-  flags.DEFINE_list(
-    "layers", None, "encoder depths L (default: the config's; the paper config's 2,4,6,8)",
-    flag_values=fv,
-  )  # fmt: skip
-
-
 def table_rows(model_config, layers: list[int]) -> list[tuple[int, dict[str, int]]]:
   """(L, component counts) per encoder depth L of `model_config` (a config's model section)."""
   from flax import nnx
@@ -80,37 +54,14 @@ def table_rows(model_config, layers: list[int]) -> list[tuple[int, dict[str, int
   return rows
 
 
-def summary_from_flags(fv: flags.FlagValues) -> int:
-  from sphere_jax.config import validate
-
-  config = fv.config
-  validate(config)
-  # The paper's totals stand beside the paper config only: not beside another file or overrides.
-  same_file = os.path.realpath(fv["config"].config_filename) == os.path.realpath(PAPER_CONFIG)
-  is_paper = same_file and not config_flags.get_override_values(fv["config"])
-  if fv.layers is None:
-    layers = sorted(PAPER_TOTAL_M) if is_paper else [config.model.num_layers]
-  else:
-    try:
-      layers = [int(x) for x in fv.layers]
-    except ValueError:
-      print(f"error: --layers={','.join(fv.layers)}: expected integers", file=sys.stderr)
-      return 2
-  rows = table_rows(config.model, layers)
+def render(rows: list[tuple[int, dict[str, int]]], paper: bool) -> str:
+  """The markdown table of `table_rows`, the paper's totals beside it when `paper`."""
   names = list(rows[0][1])
-  print("| L | " + " | ".join(names) + " | paper total |")
-  print("|" + "---|" * (len(names) + 2))
+  lines = ["| L | " + " | ".join(names) + " | paper total |", "|" + "---|" * (len(names) + 2)]
   for depth, counts in rows:
-    paper = PAPER_TOTAL_M.get(depth) if is_paper else None
-    paper_text = "-" if paper is None else f"{paper} M"
-    print(f"| {depth} | " + " | ".join(f"{counts[n]:,}" for n in names) + f" | {paper_text} |")
-  return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-  """`python -m sphere_jax.models.summary` (argv None) or the same flags from Python."""
-  return command_line.run(USAGE, define_flags, summary_from_flags, argv)
-
-
-if __name__ == "__main__":
-  main()
+    total = PAPER_TOTAL_M.get(depth) if paper else None
+    total_text = "-" if total is None else f"{total} M"
+    lines.append(
+      f"| {depth} | " + " | ".join(f"{counts[n]:,}" for n in names) + f" | {total_text} |"
+    )
+  return "\n".join(lines)

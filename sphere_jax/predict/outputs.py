@@ -20,9 +20,9 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 
-from sphere_jax.atomic_write import write_bytes
 from sphere_jax.eval import visualize
 from sphere_jax.inference import PosePrediction, pose_matrices
+from sphere_jax.io.atomic_write import write_bytes
 from sphere_jax.predict.masks import Instances
 
 # Predictor.predict returns None for a mask with 16 valid depth pixels or fewer.

@@ -1,6 +1,6 @@
 """Studies: every variant x seed trained and evaluated as its own resumable workdir, then tabled.
 
-  python -m sphere_jax.study --config configs/synthetic.py --vary loss=l1,l2,hyperbolic_l2 \
+  python -m sphere_jax.cli.study --config configs/synthetic.py --vary loss=l1,l2,hyperbolic_l2 \
       --seeds 3 --out studies/loss [--config.train.num_steps=1200] [--one_at_a_time] [--extend]
 
 Flags:

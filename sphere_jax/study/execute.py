@@ -22,12 +22,12 @@ import sys
 import time
 from typing import NamedTuple
 
-from sphere_jax import atomic_write
+from sphere_jax.io import atomic_write
 from sphere_jax.study.plan import Override, RunSpec
 
-REPO_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-TRAIN_PY = os.path.join(REPO_ROOT, "train.py")
-EVALUATE_PY = os.path.join(REPO_ROOT, "evaluate.py")
+# The installed tools (sphere_jax/cli/), so a study runs from a wheel as from a checkout.
+TRAIN = ("-m", "sphere_jax.cli.train")
+EVALUATE = ("-m", "sphere_jax.cli.evaluate")
 RUN_RECORD = "study_run.json"
 
 
@@ -137,16 +137,16 @@ def run_one(
     return RunResult(spec.name, "done", "metrics.json present")
   flags = [o.flag() for o in (*sets, *spec.overrides)] + [f"--config.seed={spec.seed}"]
   if not _trained(workdir):
-    command = [python, TRAIN_PY, "--config", base, "--workdir", workdir, *flags, "--resume"]
+    command = [python, *TRAIN, "--config", base, "--workdir", workdir, *flags, "--resume"]
     rc = _attempt(workdir, spec, "train", command, lock_fd, "study_train.log")
     if rc != 0 or not _trained(workdir):
       tail = _tail(os.path.join(workdir, "study_train.log"))
       return RunResult(spec.name, "failed", f"train.py exited with {rc}:\n{tail}")
   for split in todo:
-    command = [python, EVALUATE_PY, "--workdir", workdir, "--overlays", "0"]
-    if split.overrides:  # another test set: the run's own config, rebuilt from the same flags
+    command = [python, *EVALUATE, "--workdir", workdir, "--overlays", "0"]
+    if split.overrides:  # another test set: the run's config.json with the split's overrides
       extra = [o.flag() for o in split.overrides]
-      command += ["--config", base, *flags, *extra, "--out", os.path.join(workdir, split.folder)]
+      command += [*extra, "--out", os.path.join(workdir, split.folder)]
     rc = _attempt(workdir, spec, f"eval:{split.name}", command, lock_fd, "study_eval.log")
     if rc != 0 or read_json_or_none(metrics_path(workdir, split)) is None:
       tail = _tail(os.path.join(workdir, "study_eval.log"))

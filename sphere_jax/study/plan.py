@@ -11,7 +11,6 @@ it then resumes the whole stored plan); with `extend` it may add runs, but never
 base or the fixed overrides, so every run of a table stays comparable with every other.
 """
 
-import ast
 import hashlib
 import itertools
 import json
@@ -21,8 +20,9 @@ from typing import NamedTuple
 
 import ml_collections
 
-from sphere_jax import atomic_write
 from sphere_jax import config as config_lib
+from sphere_jax.config import overrides as overrides_lib
+from sphere_jax.io import atomic_write
 
 # The paper's switches by short name (the config variants' table, one place for both), plus
 # a few budget knobs.
@@ -96,44 +96,14 @@ def resolve_key(key: str, config: ml_collections.ConfigDict, what: str) -> str:
   key = ALIASES.get(key.strip(), key.strip())
   if key in RESERVED:
     raise ValueError(f"{what}: {key!r} is set by the study itself (use --seeds for seeds)")
-  node = config
-  for part in key.split("."):
-    if not isinstance(node, ml_collections.ConfigDict) or part not in node:
-      aliases = ", ".join(sorted(ALIASES))
-      raise ValueError(f"{what}: no config field {key!r} (aliases: {aliases})")
-    node = node[part]
-  if isinstance(node, ml_collections.ConfigDict):
-    raise ValueError(f"{what}: {key!r} is a config section, not a field")
-  return key
-
-
-def field_value(config: ml_collections.ConfigDict, key: str):
-  node = config
-  for part in key.split("."):
-    node = node[part]
-  return node
-
-
-def coerce(value: str, current, what: str):
-  """`value` parsed as the type of the field's current value (as absl's config flags do)."""
   try:
-    if isinstance(current, bool):
-      low = value.lower()
-      if low not in ("true", "false", "1", "0"):
-        raise ValueError(value)
-      return low in ("true", "1")
-    if isinstance(current, int):
-      return int(value)
-    if isinstance(current, float):
-      return float(value)
-    if isinstance(current, tuple | list):
-      parsed = ast.literal_eval(value)
-      if not isinstance(parsed, tuple | list):
-        raise ValueError(value)
-      return tuple(parsed)
-  except (ValueError, SyntaxError) as e:
-    raise ValueError(f"{what}: {value!r} is not a {type(current).__name__}") from e
-  return value
+    return overrides_lib.resolve_field(key, config, what)
+  except ValueError as e:
+    raise ValueError(f"{e} (aliases: {', '.join(sorted(ALIASES))})") from None
+
+
+field_value = overrides_lib.field_value
+coerce = overrides_lib.coerce
 
 
 def check_value(key: str, value: str, config: ml_collections.ConfigDict, what: str) -> None:
@@ -192,14 +162,7 @@ def build_runs(config, vary: list[str], seeds: list[int], one_at_a_time: bool) -
 
 def apply_overrides(config, overrides) -> ml_collections.ConfigDict:
   """A copy of `config` with the overrides applied (the parent's view of a run's config)."""
-  config = ml_collections.ConfigDict(config.to_dict())
-  for key, value in overrides:
-    *path, last = key.split(".")
-    node = config
-    for part in path:
-      node = node[part]
-    node[last] = coerce(value, node[last], key)
-  return config
+  return overrides_lib.apply(config, [(o.key, o.value) for o in overrides])
 
 
 def make_plan(base: str, sets: list[str], vary: list[str], seeds: list[int], one_at_a_time: bool):

@@ -14,8 +14,8 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from sphere_jax import atomic_write
 from sphere_jax.config import NOCS_CATEGORIES
+from sphere_jax.io import atomic_write
 from sphere_jax.study import execute
 from sphere_jax.study.plan import RunSpec
 

@@ -22,16 +22,16 @@ import orbax.checkpoint as ocp
 
 # Reading (damage checks, errors, the fallback to an older step) is shared with inference,
 # which restores the weights alone; the names stay importable from here.
-from sphere_jax.checkpoint_reading import (
+from sphere_jax.io.checkpoint_reading import (
   CheckpointError,
   guarded_restore,
   newest_readable,
   root_cause,
   short,
 )
-from sphere_jax.checkpoint_reading import CheckpointMismatchError as CheckpointMismatchError
-from sphere_jax.checkpoint_reading import CorruptCheckpointWarning as CorruptCheckpointWarning
-from sphere_jax.checkpoint_reading import is_orbax_leftover as is_orbax_leftover
+from sphere_jax.io.checkpoint_reading import CheckpointMismatchError as CheckpointMismatchError
+from sphere_jax.io.checkpoint_reading import CorruptCheckpointWarning as CorruptCheckpointWarning
+from sphere_jax.io.checkpoint_reading import is_orbax_leftover as is_orbax_leftover
 from sphere_jax.train.state import TrainState
 
 

@@ -31,8 +31,8 @@ import ml_collections
 import numpy as np
 import optax
 
-from sphere_jax import atomic_write, checkpoint_reading
 from sphere_jax import config as config_lib
+from sphere_jax.io import atomic_write, checkpoint_reading
 from sphere_jax.models import functional
 from sphere_jax.train import resume
 

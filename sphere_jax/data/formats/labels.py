@@ -20,8 +20,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from sphere_jax.data.formats import safe_pickle
 from sphere_jax.geometry import rotations
+from sphere_jax.io import safe_pickle
 
 # |R R^T - I| entries and |det R - 1| above this are not a rotation. Labels hold float32 rotations
 # from SVD / Rodrigues (error ~1e-6); a transposed, scaled or garbled matrix is off by O(1).

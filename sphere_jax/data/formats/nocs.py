@@ -2,7 +2,7 @@
 
 Layout, keys and encodings: docs/conventions.md#nocs. `NocsTrainSource` yields one
 `InstanceRecord` per annotated instance of the `*_label.pkl` files (written by
-`python -m sphere_jax.data.prepare`); `NocsTestSource` yields one `detections.TestImage` (the
+`python -m sphere_jax.cli.prepare`); `NocsTestSource` yields one `detections.TestImage` (the
 type HouseCat6D's reader shares) per segmentation-results pickle, with the detections to
 estimate and the ground truth block the result pickles carry. Both are random access and
 picklable, for grain `MapDataset` workers: they hold paths and small index arrays and open
@@ -52,7 +52,7 @@ def read_list(path: str) -> list[str]:
   """Lines of an image list file (e.g. 'train/00000/0000')."""
   if not os.path.isfile(path):
     raise FileNotFoundError(
-      f"missing list file {path}; run `python -m sphere_jax.data.prepare --root ROOT`"
+      f"missing list file {path}; run `python -m sphere_jax.cli.prepare --root ROOT`"
     )
   with open(path) as f:
     return [line.strip() for line in f if line.strip()]

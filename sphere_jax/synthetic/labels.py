@@ -14,7 +14,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from sphere_jax.data.synthetic import render, shapes
+from sphere_jax.synthetic import render, shapes
 
 MIN_PIXELS = 64
 HANDLE_MIN_PIXELS = 16

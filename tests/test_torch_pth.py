@@ -1,4 +1,4 @@
-"""Tests for sphere_jax.data.formats.torch_checkpoint: the torch-free .pth state-dict reader.
+"""Tests for sphere_jax.io.torch_pth: the torch-free .pth state-dict reader.
 
 Oracles are files written by real torch (tests/fixtures/make_dinov2_fixture.py): tensors.pth
 with tensors.npz (torch's own .numpy() of the same tensors), and the reduced DINOv2 state dict.
@@ -13,7 +13,7 @@ import ml_dtypes
 import numpy as np
 import pytest
 
-from sphere_jax.data.formats import torch_checkpoint as tc
+from sphere_jax.io import torch_pth as tc
 
 FIXTURES = pathlib.Path(__file__).parent / "fixtures" / "dinov2"
 PTH = FIXTURES / "vit_tiny.pth"

@@ -21,8 +21,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from sphere_jax.data.synthetic import mesh as mesh_lib
 from sphere_jax.geometry import rotations
+from sphere_jax.synthetic import mesh as mesh_lib
 
 CATEGORIES = ("bottle", "bowl", "camera", "can", "laptop", "mug")  # class id = index + 1
 SYNSETS = ("02876657", "02880940", "02942699", "02946921", "03642806", "03797390")  # ShapeNet

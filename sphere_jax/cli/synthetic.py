@@ -1,4 +1,4 @@
-"""Command line of the synthetic dataset generator (`sphere_jax.data.synthetic.generate`).
+"""Command line of the synthetic dataset generator (`sphere_jax.synthetic.generate`).
 
 The defaults make the set that `python train.py` (configs/synthetic.py) generates itself:
 DEFAULT_TRAIN train and DEFAULT_TEST test images from seed DEFAULT_SEED, standard difficulty,
@@ -14,7 +14,7 @@ from sphere_jax import command_line
 
 USAGE = """\
 Renders procedural NOCS-category scenes in the CAMERA25 layout under --out.
-usage: python -m sphere_jax.data.synthetic --out=DIR [--train=N --test=M --seed=S ...]"""
+usage: python -m sphere_jax.cli.synthetic --out=DIR [--train=N --test=M --seed=S ...]"""
 # configs/synthetic.py's data.synthetic: what `python train.py` generates when data is absent.
 DEFAULT_TRAIN, DEFAULT_TEST, DEFAULT_SEED = 1200, 100, 0
 
@@ -43,7 +43,7 @@ def define_flags(fv: flags.FlagValues, argv: list[str] | None = None) -> None:
 
 
 def generate_from_flags(fv: flags.FlagValues) -> int:
-  from sphere_jax.data.synthetic.dataset import generate
+  from sphere_jax.synthetic.dataset import generate
 
   start = time.time()
   first = []
@@ -77,7 +77,7 @@ def generate_from_flags(fv: flags.FlagValues) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-  """`python -m sphere_jax.data.synthetic` (argv None) or the same flags from Python."""
+  """The shell's command line (argv None: exits with the status) or these flags from Python."""
   return command_line.run(USAGE, define_flags, generate_from_flags, argv)
 
 

@@ -1,6 +1,6 @@
 """Writes the record shards of a config's training set (see `sphere_jax.data.records`).
 
-  python -m sphere_jax.data.build_records --config configs/synthetic.py --out DIR
+  python -m sphere_jax.cli.build_records --config configs/synthetic.py --out DIR
   python train.py --config configs/synthetic.py --config.data.records=DIR
 
 The shards go straight into DIR (records_info.json and records-*.array_record), with the
@@ -15,20 +15,18 @@ import sys
 import time
 
 from absl import flags
-from ml_collections import config_flags
 
 from sphere_jax import command_line
-from sphere_jax import config as config_lib
 
 USAGE = """\
 Writes the training record shards of a config (records_info.json, records-*.array_record).
-usage: python -m sphere_jax.data.build_records --config=FILE[:ARG] --out=DIR [--config.a.b=V]"""
+usage: python -m sphere_jax.cli.build_records --config=FILE[:ARG] --out=DIR [--config.a.b=V]"""
 
 
 def define_flags(fv: flags.FlagValues, argv: list[str] | None = None) -> None:
-  config_flags.DEFINE_config_file(
-    "config", None, "config file (required); --config.a.b=V overrides a field",
-    flag_values=fv, sys_argv=argv,
+  command_line.define_config_flag(
+    fv, argv, help_text="config: a built-in name or a file (required); --config.a.b=V "
+    "overrides a field",
   )  # fmt: skip
   flags.DEFINE_string(
     "out", None, "shards folder: records_info.json, records-*.array_record (required)",
@@ -41,10 +39,12 @@ def define_flags(fv: flags.FlagValues, argv: list[str] | None = None) -> None:
 
 
 def build_from_flags(fv: flags.FlagValues) -> int:
+  from sphere_jax import config as config_lib
   from sphere_jax.data import datasets, records
 
   config = fv.config
   config.data.records = fv.out
+  config_lib.import_extensions(config, where=fv["config"].config_filename)
   config_lib.validate(config)
   datasets.prepare_images(config)  # generates the synthetic set if absent
   now = datasets.records_fingerprint(config)
@@ -72,7 +72,7 @@ def build_from_flags(fv: flags.FlagValues) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-  """`python -m sphere_jax.data.build_records` (argv None) or the same flags from Python."""
+  """The shell's command line (argv None: exits with the status) or these flags from Python."""
   return command_line.run(USAGE, define_flags, build_from_flags, argv)
 
 

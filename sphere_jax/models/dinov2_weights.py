@@ -4,7 +4,7 @@ Two sources hold the same ViT weights under different names:
 
 * the torch-hub checkpoint `dinov2_vits14_pretrain.pth`, a plain state dict written by
   `torch.save`, with the official facebookresearch/dinov2 names (`blocks.3.attn.qkv.weight`,
-  ...), read without torch by `sphere_jax.data.formats.torch_checkpoint`;
+  ...), read without torch by `sphere_jax.io.torch_pth`;
 * the Hugging Face `facebook/dinov2-small` `model.safetensors`, with `Dinov2Model` names
   (`encoder.layer.3.attention.attention.query.weight`, ...; transformers' own
   convert_dinov2_to_hf.py defines the renaming, including the split of `qkv` into query, key,
@@ -25,7 +25,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from sphere_jax.data.formats.torch_checkpoint import CheckpointError, read_torch_state_dict
+from sphere_jax.io.torch_pth import CheckpointError, read_torch_state_dict
 
 # Our parameter path -> array, with blocks under integer keys as `nnx.List` stores them.
 type FlatParams = dict[tuple[str | int, ...], np.ndarray]

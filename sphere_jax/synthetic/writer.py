@@ -17,7 +17,7 @@ import pickle
 import cv2
 import numpy as np
 
-from sphere_jax.data.synthetic import labels, render, scene, shapes
+from sphere_jax.synthetic import labels, render, scene, shapes
 
 PICKLE_PROTOCOL = 4  # readable by every Python 3 the predecessors ran on
 

@@ -6,8 +6,8 @@ This file imports nothing of sphere_jax: copy it beside a `model.jaxexport` and
   model = export_runtime.load("model.jaxexport")
   out = model.run(points, rgb, pixel_index, image, category, seed)   # dict of NumPy arrays
 
-`python -m sphere_jax.export` writes the artefact; `sphere_jax.inference.load_exported` wraps this
-runtime with the project's point sampling to offer `Predictor.predict`. What `run` takes is the
+`python -m sphere_jax.cli.export` writes the artefact; `sphere_jax.inference.load_exported` wraps
+this runtime with the project's point sampling to offer `Predictor.predict`. What `run` takes is the
 sampled instances (`metadata["inputs"]`: names, shapes with B the number of instances, dtypes);
 what it returns is `metadata["outputs"]` (rotation, translation in metres, size in metres, the
 predicted NOCS and the RANSAC inlier ratio).
@@ -88,5 +88,5 @@ class ExportedModel:
 
 
 def load(path: str) -> ExportedModel:
-  """Reads an artefact written by `python -m sphere_jax.export`."""
+  """Reads an artefact written by `python -m sphere_jax.cli.export`."""
   return ExportedModel(path)

@@ -1,4 +1,8 @@
-"""Command line of the study harness; see the package docstring for the flags."""
+"""Ablation studies: `python -m sphere_jax.cli.study` (`sphere-jax study`).
+
+The plan, the runs and the tables: the package sphere_jax/study/ (its docstring lists the
+flags' meaning); docs/ablations.md shows the study of the paper's ablations.
+"""
 
 import fcntl
 import os
@@ -13,7 +17,8 @@ from sphere_jax.study import execute, plan
 
 USAGE = """\
 Trains and evaluates every variant x seed under --out; tables mean and spread over seeds.
-usage: python -m sphere_jax.study --config=FILE[:ARG] --out=DIR --vary=KEY=V1,V2 [--seeds=3]"""
+usage: python -m sphere_jax.cli.study --config=NAME|FILE[:ARG] --out=DIR --vary=KEY=V1,V2
+       [--seeds=N] [--one_at_a_time] [--extend]"""
 _SPLIT_NAME = re.compile(r"^[A-Za-z0-9_-]+$")
 
 
@@ -57,9 +62,9 @@ def _splits_from_json(items) -> list[execute.EvalSplit]:
 
 
 def define_flags(fv: flags.FlagValues, argv: list[str] | None = None) -> None:
-  config_flags.DEFINE_config_file(
-    "config", None, "base config file (required); --config.a.b=V: an override of every run",
-    flag_values=fv, sys_argv=argv,
+  command_line.define_config_flag(
+    fv, argv, help_text="base config: a built-in name or a file (required); --config.a.b=V: "
+    "an override of every run",
   )  # fmt: skip
   flags.DEFINE_string("out", None, "study folder: study.json, runs, tables (required)",
                       flag_values=fv)  # fmt: skip
@@ -107,10 +112,6 @@ def run_study(fv: flags.FlagValues) -> int:
       print(run.name, " ".join(o.flag() for o in run.overrides))
     return 0
 
-  missing = [p for p in (execute.TRAIN_PY, execute.EVALUATE_PY) if not os.path.exists(p)]
-  if missing and not fv.table_only:
-    print(f"study: {missing} not found: run from a source checkout of sphere-jax", file=sys.stderr)
-    return 2
   os.makedirs(fv.out, exist_ok=True)
   lock = open(os.path.join(fv.out, "study.lock"), "w")  # noqa: SIM115 (held until exit)
   try:
@@ -142,7 +143,7 @@ def run_study(fv: flags.FlagValues) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-  """`python -m sphere_jax.study` (argv None) or the same flags from Python."""
+  """The shell's command line (argv None: exits with the status) or these flags from Python."""
   return command_line.run(USAGE, define_flags, run_study, argv)
 
 

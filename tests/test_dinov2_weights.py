@@ -1,8 +1,8 @@
-"""Tests for sphere_jax.models.checkpoint_import: DINOv2 renaming from .pth and HF safetensors.
+"""Tests for sphere_jax.models.dinov2_weights: DINOv2 renaming from .pth and HF safetensors.
 
 Oracles are files written by real torch / the official code (tests/fixtures/make_dinov2_fixture.py):
 the reduced DINOv2 saved both as a torch state dict and as Hugging Face safetensors. The torch
-file reader itself is tested in tests/test_torch_checkpoint.py.
+file reader itself is tested in tests/test_torch_pth.py.
 """
 
 import pathlib
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import safetensors.numpy
 
-from sphere_jax.models import checkpoint_import as ci
+from sphere_jax.models import dinov2_weights as ci
 
 FIXTURES = pathlib.Path(__file__).parent / "fixtures" / "dinov2"
 PTH = FIXTURES / "vit_tiny.pth"

@@ -25,8 +25,8 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from sphere_jax.data.synthetic import hard as hard_lib
-from sphere_jax.data.synthetic import labels, raster, render, scene, shapes, writer
+from sphere_jax.synthetic import hard as hard_lib
+from sphere_jax.synthetic import labels, raster, render, scene, shapes, writer
 
 VERSION = 1
 MAX_ATTEMPTS = 20  # re-draws of an image whose instances are all too occluded (or too big)
@@ -196,7 +196,7 @@ def _write_lists_and_info(
 
   cam = raster.CAMERA25
   info = {
-    "generator": "sphere_jax.data.synthetic",
+    "generator": "sphere_jax.synthetic",
     "version": VERSION,
     "seed": seed,
     "depth_noise": depth_noise,

@@ -13,10 +13,10 @@ import functools
 
 import numpy as np
 
-from sphere_jax.data.synthetic import appearance, raster, render, shapes
-from sphere_jax.data.synthetic import hard as hard_lib
-from sphere_jax.data.synthetic import mesh as mesh_lib
 from sphere_jax.geometry import rotations
+from sphere_jax.synthetic import appearance, raster, render, shapes
+from sphere_jax.synthetic import hard as hard_lib
+from sphere_jax.synthetic import mesh as mesh_lib
 
 SPLIT_CODES = {"train": 0, "val": 1}
 IMAGES_PER_SCENE = 10  # CAMERA25 folders hold 10 images; they share the table here

@@ -1,6 +1,6 @@
 """Procedural scenes of the six NOCS categories, rendered and written in the CAMERA25 layout.
 
-`python -m sphere_jax.data.synthetic --out DIR [--train N --test M --seed S]` (or `generate`)
+`python -m sphere_jax.cli.synthetic --out DIR [--train N --test M --seed S]` (or `generate`)
 writes the dataset; `scene.sample_frame` + `labels.annotate` give one image in memory.
 `--difficulty hard` (module `hard`) writes the hard split: extra occluders, Kinect-like depth
 noise and holes, and imperfect segmentation-results masks, the ground truth kept exact; e.g.
@@ -8,6 +8,6 @@ noise and holes, and imperfect segmentation-results masks, the ground truth kept
 scenes (same seed and --val_models) made hard.
 """
 
-from sphere_jax.data.synthetic.dataset import generate
+from sphere_jax.synthetic.dataset import generate
 
 __all__ = ["generate"]

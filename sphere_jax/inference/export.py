@@ -1,38 +1,31 @@
 """Exports a trained model's whole inference path as one serialised `jax.export` artefact.
 
-  python -m sphere_jax.export --workdir workdirs/synthetic --out model.jaxexport
-  python -m sphere_jax.export --workdir W --out M.jaxexport --platforms cpu --step 3600
+  python -m sphere_jax.cli.export --workdir workdirs/synthetic --out model.jaxexport
+  python -m sphere_jax.cli.export --workdir W --out M.jaxexport --platforms cpu --step 3600
 
 What is exported: the function of `sphere_jax.inference` (t/s network, rotation network,
-RANSAC-Umeyama, pose composition) from the six sampled-instance arrays to the poses, with the
-number of instances B symbolic (one artefact for any B), lowered for every platform of
-`--platforms` (default cpu and cuda: lowering for CUDA needs no GPU here). The weights travel as
-the function's first argument, stored beside it in the same .npz (see
-`sphere_jax/export_runtime.py` for the layout); `<out>.json` repeats the metadata for people
-and tools: input and output names, shapes and dtypes, num_points, crop size, class names, the
-config's eval settings, the seed, the jax version.
+RANSAC-Umeyama, pose composition) from the six sampled-instance arrays to the poses, with the number
+of instances B symbolic (one artefact for any B), lowered for every platform of `--platforms`
+(default cpu and cuda: lowering for CUDA needs no GPU here). The weights travel as the function's
+first argument, stored beside it in the same .npz (see `export_runtime.py` for the layout);
+`<out>.json` repeats the metadata for people and tools: input and output names, shapes and dtypes,
+num_points, crop size, class names, the config's eval settings, the seed, the jax version.
 
-Running it needs jax, numpy and flatbuffers only (`sphere_jax/export_runtime.py` is
+Running it needs jax, numpy and flatbuffers only (`export_runtime.py` is
 self-contained); `sphere_jax.inference.load_exported(path)` adds the NumPy point sampling and
 gives `Predictor.predict`'s signature.
 """
 
 import json
 import os
-import sys
 
 import jax
 import numpy as np
-from absl import flags
 
-from sphere_jax import atomic_write, command_line, compile_cache, export_runtime
-from sphere_jax import config as config_lib
 from sphere_jax.data import datasets
-from sphere_jax.inference import INPUT_NAMES, Predictor
-
-USAGE = """\
-Exports a trained workdir's inference path (jax.export, symbolic instance count) to one file.
-usage: python -m sphere_jax.export --workdir=DIR --out=FILE.jaxexport [--platforms=cpu,cuda]"""
+from sphere_jax.inference import export_runtime
+from sphere_jax.inference.predictor import INPUT_NAMES
+from sphere_jax.io import atomic_write
 
 PLATFORMS = ("cpu", "cuda", "rocm", "tpu")
 
@@ -109,53 +102,3 @@ def write(path: str, serialized: bytes, weights: list, metadata: dict) -> tuple[
   atomic_write.write_atomic(path, write_npz)
   atomic_write.write_text(path + ".json", text + "\n")
   return path, path + ".json"
-
-
-def define_flags(fv: flags.FlagValues, argv=None) -> None:
-  flags.DEFINE_string(
-    "workdir", None, "A training workdir (config.json + checkpoints).", flag_values=fv
-  )
-  flags.DEFINE_string(
-    "out", None, "The artefact file, e.g. model.jaxexport (JSON beside it).", flag_values=fv
-  )
-  flags.DEFINE_integer(
-    "step", None, "Checkpoint step (default: the newest that reads).", flag_values=fv
-  )
-  flags.DEFINE_list(
-    "platforms", ["cpu", "cuda"], f"Lower for these, of {', '.join(PLATFORMS)}.", flag_values=fv
-  )
-  flags.DEFINE_integer(
-    "seed", 0, "The seed of point sampling and RANSAC (as Predictor's).", flag_values=fv
-  )
-
-
-def export_from_flags(fv: flags.FlagValues) -> int:
-  if not fv.workdir or not fv.out:
-    print("error: --workdir and --out are required (see --help)", file=sys.stderr)
-    return 2
-  unknown = [p for p in fv.platforms if p not in PLATFORMS]
-  if unknown or not fv.platforms:
-    print(
-      f"error: --platforms={','.join(fv.platforms)}: choose from {', '.join(PLATFORMS)}",
-      file=sys.stderr,
-    )
-    return 2
-  compile_cache.enable()
-  config = config_lib.read_config(fv.workdir)
-  predictor = Predictor.from_checkpoint(fv.workdir, step=fv.step, config=config, seed=fv.seed)
-  serialized, weights, metadata = export_predictor(predictor, fv.platforms)
-  path, meta_path = write(fv.out, serialized, weights, metadata)
-  size = os.path.getsize(path) / 2**20
-  print(
-    f"wrote {path} ({size:.1f} MiB, platforms {', '.join(metadata['platforms'])}) and {meta_path}"
-  )
-  return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-  """`python -m sphere_jax.export` (argv None) or the same flags from Python."""
-  return command_line.run(USAGE, define_flags, export_from_flags, argv)
-
-
-if __name__ == "__main__":
-  main()

@@ -13,7 +13,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from sphere_jax.data.synthetic import appearance, noise, raster, shapes
+from sphere_jax.synthetic import appearance, noise, raster, shapes
 
 MAX_RANGE = 5.0  # metres; farther surfaces read as invalid depth (0)
 FLOOR_DROP = 0.72  # metres from the table top down to the floor

@@ -19,7 +19,7 @@ from collections.abc import Callable, Mapping
 
 import numpy as np
 
-from sphere_jax.data.formats import safe_pickle
+from sphere_jax.io import safe_pickle
 
 _TORCH_STORAGE_DTYPES = {
   "FloatStorage": np.dtype(np.float32),
@@ -39,7 +39,7 @@ _LEGACY_TORCH_HEAD = b"\x80\x02\x8a\x0a" + (0x1950A86A20F9469CFC6C).to_bytes(10,
 
 class CheckpointError(ValueError):
   """A checkpoint file that cannot be read, or (raised by the importers that read it, such as
-  `sphere_jax.models.checkpoint_import`) does not fit the model; the message names why."""
+  `sphere_jax.models.dinov2_weights`) does not fit the model; the message names why."""
 
 
 class _StorageType(collections.namedtuple("_StorageType", "name")):

@@ -12,7 +12,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from sphere_jax.data.synthetic.shapes import CATEGORIES
+from sphere_jax.synthetic.shapes import CATEGORIES
 
 NUM_PARTS = 4
 PLAIN, STRIPES_Y, STRIPES_ANGLE, CHECKER, LABEL, BLOTCH, DOTS, GRID = range(8)

@@ -215,6 +215,13 @@ class Predictor(ImagePoser):
     """(params, frozen, batch_stats) State pytrees."""
     return self._weights
 
+  @property
+  def anchors(self) -> np.ndarray:
+    """(M, 3) the model's grid anchors A (the NOCS targets are R^T A)."""
+    from sphere_jax.models import build
+
+    return np.asarray(build.grid(self.config.model).anchors)
+
   @classmethod
   def from_checkpoint(
     cls,
@@ -238,10 +245,11 @@ class Predictor(ImagePoser):
     """
     # Imported here, not at the top: Flax (the model) and orbax (the reader) cost seconds of
     # start-up that an exported model (`load_exported`) does not need.
-    from sphere_jax import checkpoint_reading
+    from sphere_jax.io import checkpoint_reading
     from sphere_jax.models import functional
 
     config = config_lib.read_config(workdir) if config is None else config
+    config_lib.check_registered(config, config_lib.extensions.MODEL_FIELDS)  # not the loss
     # The frozen DINOv2 comes from the checkpoint (TrainState.frozen), not the .pth the run was
     # trained from: a copied workdir evaluates without it.
     model_def, abstract = functional.abstract_model(config.model)
@@ -271,7 +279,7 @@ class Predictor(ImagePoser):
 
 
 class ExportedPredictor(ImagePoser):
-  """An exported model (`python -m sphere_jax.export`): the same `predict`, no Flax model.
+  """An exported model (`python -m sphere_jax.cli.export`): the same `predict`, no Flax model.
 
   Its metadata (the JSON written beside the artefact, also stored inside it) gives the
   sampling settings; `config` is None.
@@ -280,7 +288,7 @@ class ExportedPredictor(ImagePoser):
   config = None
 
   def __init__(self, path: str, *, seed: int | None = None):
-    from sphere_jax import export_runtime  # jax + numpy only
+    from sphere_jax.inference import export_runtime  # jax + numpy only
 
     self.model = export_runtime.load(path)
     meta = self.model.metadata

@@ -24,7 +24,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from sphere_jax.data.synthetic import raster
+from sphere_jax.synthetic import raster
 
 DIFFICULTIES = ("standard", "hard")
 

@@ -18,10 +18,15 @@ import warnings
 
 import jax
 
-from sphere_jax import checkpoint_reading, compile_cache, export, inference
+from sphere_jax import compile_cache, inference
+from sphere_jax import config as config_lib
+from sphere_jax.inference import export
+from sphere_jax.io import checkpoint_reading
 
 
-def exported_path(workdir: str, step: int | None, cache_dir: str) -> str | None:
+def exported_path(
+  workdir: str, step: int | None, cache_dir: str, overrides: tuple[str, ...] = ()
+) -> str | None:
   """Where the exported copy of `workdir`'s model lives in `cache_dir`'s sibling folder;
   None when the workdir has no config.json or no finished checkpoint (the live path then
   raises its own clear error)."""
@@ -34,20 +39,23 @@ def exported_path(workdir: str, step: int | None, cache_dir: str) -> str | None:
   with open(config_json, "rb") as f:
     digest.update(f.read())
   folders = [(s, os.stat(os.path.join(checkpoints, str(s))).st_mtime_ns) for s in steps]
-  for part in (os.path.realpath(workdir), step, folders, jax.__version__):
+  for part in (os.path.realpath(workdir), step, folders, jax.__version__, *overrides):
     digest.update(repr(part).encode())
   folder = os.path.join(os.path.dirname(os.path.abspath(cache_dir)), "exported")
   return os.path.join(folder, digest.hexdigest()[:24] + ".jaxexport")
 
 
-def load(workdir: str, step: int | None = None):
+def load(workdir: str, step: int | None = None, overrides=()):
   """The workdir's model: the cached exported copy when there is one, else the live Predictor,
-  exported into the cache for the next run (the live one answers this run)."""
+  exported into the cache for the next run (the live one answers this run). `overrides`:
+  'a.b=V' texts laid over its config.json (part of the cache key)."""
+  overrides = tuple(overrides)
+  config = config_lib.read_config(workdir, overrides=overrides)  # extensions imported, checked
   cache_dir = compile_cache.resolve_dir()
-  path = None if cache_dir is None else exported_path(workdir, step, cache_dir)
+  path = None if cache_dir is None else exported_path(workdir, step, cache_dir, overrides)
   if path is not None and os.path.isfile(path):
     return inference.load_exported(path)
-  predictor = inference.Predictor.from_checkpoint(workdir, step=step)
+  predictor = inference.Predictor.from_checkpoint(workdir, step=step, config=config)
   if path is not None:
     # jax.export names CUDA 'cuda' where the backend says 'gpu'.
     platform = {"gpu": "cuda"}.get(jax.default_backend(), jax.default_backend())
