@@ -25,14 +25,14 @@ from sphere_jax.models import build, image_features
 from sphere_jax.models.spherepose import TRAINABLE, count_params
 
 REPO = train_worker.REPO_ROOT
-EXAMPLES = ("add_loss", "add_grid", "add_backbone")
+EXAMPLES = ("losses", "grids", "backbones")  # docs/examples/my_fork/<name>.py
 
 
 def _example(name: str):
   """docs/examples/<name>.py, imported once (its registration runs once)."""
   module_name = f"_sphere_jax_example_{name}"
   if module_name not in sys.modules:
-    path = os.path.join(REPO, "docs", "examples", f"{name}.py")
+    path = os.path.join(REPO, "docs", "examples", "my_fork", f"{name}.py")
     spec = importlib.util.spec_from_file_location(module_name, path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
@@ -51,7 +51,8 @@ def _read(*parts: str) -> str:
 def test_contributing_quotes_each_example_verbatim():
   blocks = re.findall(r"```python\n(.*?)```", _read("CONTRIBUTING.md"), re.S)
   for name in EXAMPLES:
-    assert _read("docs", "examples", f"{name}.py") in blocks, f"{name}.py is not quoted as it is"
+    text = _read("docs", "examples", "my_fork", f"{name}.py")
+    assert text in blocks, f"my_fork/{name}.py is not quoted as it is"
 
 
 DOCS = ["README.md", "architecture.md", "decisions.md", "conventions.md", "jax_stack.md"]
@@ -122,7 +123,7 @@ def test_no_file_cites_what_is_not_in_the_repository():
 
 
 def test_example_loss_is_registered_and_matches_numpy():
-  example = _example("add_loss")
+  example = _example("losses")
   assert losses.get("squared_l2") is example.squared_l2 and "squared_l2" in losses.names()
   rng = np.random.default_rng(0)
   pred, target = rng.normal(size=(2, 7, 3))
@@ -137,7 +138,7 @@ def test_example_loss_is_registered_and_matches_numpy():
 def test_one_config_line_trains_with_the_example_loss(tmp_path, tmp_path_factory, monkeypatch):
   from sphere_jax.train import loop
 
-  _example("add_loss")
+  _example("losses")
   requested = []
   real_get = losses.get
 
@@ -165,7 +166,7 @@ def test_one_config_line_trains_with_the_example_loss(tmp_path, tmp_path_factory
 def test_config_check_accepts_the_registered_loss():
   from sphere_jax import config as config_lib
 
-  _example("add_loss")
+  _example("losses")
   c = config_lib.default_config()
   c.loss.name = "squared_l2"
   config_lib.validate(c)  # train.py checks the config before any work
@@ -177,7 +178,7 @@ def test_config_check_accepts_the_registered_loss():
 
 @pytest.mark.parametrize(
   "field, value, example",
-  [("grid", "icosahedron", "add_grid"), ("image_features", "patch_conv", "add_backbone")],
+  [("grid", "icosahedron", "grids"), ("image_features", "patch_conv", "backbones")],
 )
 def test_config_check_accepts_registered_grids_and_backbones(field, value, example):
   from sphere_jax import config as config_lib
@@ -196,7 +197,7 @@ def test_config_check_accepts_registered_grids_and_backbones(field, value, examp
 
 
 def test_example_grid_is_an_icosahedron_with_nearest_vertex_cells():
-  _example("add_grid")
+  _example("grids")
   grid = grids.get("icosahedron")
   assert "icosahedron" in grids.names() and grid.num_cells == 12
   a = np.asarray(grid.anchors, np.float64)
@@ -219,7 +220,7 @@ def test_example_grid_is_an_icosahedron_with_nearest_vertex_cells():
 
 
 def test_registering_a_taken_grid_name_or_a_bad_factory_fails():
-  _example("add_grid")
+  _example("grids")
   with pytest.raises(ValueError, match="already exists"):
     grids.register("healpix")(lambda **_: None)
   with pytest.raises(ValueError, match="already exists"):
@@ -253,7 +254,7 @@ def _jitted_forward(model):
 
 
 def test_one_config_line_builds_the_model_on_the_example_grid():
-  _example("add_grid")
+  _example("grids")
   cfg = _tiny_model_config()
   cfg.grid = "icosahedron"  # the one line
   model = build.rotation_model(cfg, rngs=nnx.Rngs(0))
@@ -269,7 +270,7 @@ def test_one_config_line_builds_the_model_on_the_example_grid():
 
 
 def test_one_config_line_builds_the_model_with_the_example_backbone():
-  example = _example("add_backbone")
+  example = _example("backbones")
   assert "patch_conv" in image_features.backbone_names()
   cfg = _tiny_model_config()
   cfg.image_features = "patch_conv"  # the one line
@@ -295,7 +296,7 @@ def test_one_config_line_builds_the_model_with_the_example_backbone():
 
 
 def test_registering_a_taken_backbone_name_fails():
-  _example("add_backbone")
+  _example("backbones")
   for name in ("dinov2", "patch_conv"):
     with pytest.raises(ValueError, match="already exists"):
       image_features.register_image_backbone(name)(lambda cfg, *, rngs: (None, 0))
