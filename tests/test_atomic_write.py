@@ -1,4 +1,4 @@
-"""Tests of sphere_jax/atomic_write.py: a failed write leaves the old file and no leftovers."""
+"""Tests of sphere_jax/io/atomic_write.py: a failed write leaves the old file and no leftovers."""
 
 import json
 import os

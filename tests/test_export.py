@@ -1,4 +1,4 @@
-"""Tests of sphere_jax/export.py and export_runtime.py: the serialised inference path.
+"""Tests of sphere_jax/inference/export.py and export_runtime.py: the serialised inference path.
 
 A tiny freshly initialised model (no training needed: agreement does not depend on the weights)
 is exported once per module, with the number of instances symbolic.
@@ -16,8 +16,8 @@ import train_worker
 from flax import nnx
 
 from sphere_jax import compile_cache, inference
-from sphere_jax.config import write_config
 from sphere_jax.cli import export as export_cli
+from sphere_jax.config import write_config
 from sphere_jax.inference import export, export_runtime
 from sphere_jax.models import build, functional
 

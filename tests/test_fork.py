@@ -31,7 +31,8 @@ def _commands() -> list[str]:
 
 def test_the_documented_commands_are_the_five_tools():
   tools = [shlex.split(line)[2] for line in _commands()]
-  assert tools == [f"sphere_jax.cli.{t}" for t in ("train", "evaluate", "predict", "export", "study")]
+  expected = ("train", "evaluate", "predict", "export", "study")
+  assert tools == [f"sphere_jax.cli.{t}" for t in expected]
 
 
 @pytest.mark.slow

@@ -1,4 +1,4 @@
-"""Tests of sphere_jax/inference.py: checkpoint loading, predict(), and its pose plumbing."""
+"""Tests of sphere_jax/inference/predictor.py: checkpoint loading, predict(), the pose plumbing."""
 
 import itertools
 import os

@@ -1,4 +1,4 @@
-"""Tests of sphere_jax/data/formats/safe_pickle.py: plain data loads, code never runs.
+"""Tests of sphere_jax/io/safe_pickle.py: plain data loads, code never runs.
 
 Every payload's `__reduce__` would create a marker file if it ran; each test checks the marker is
 absent afterwards, so a refusal that came only after the call would fail.

@@ -1,4 +1,4 @@
-"""Tests of sphere_jax/predict/served_model.py: predict.py --workdir serves a cached export.
+"""Tests of sphere_jax/inference/served_model.py: predict.py --workdir serves a cached export.
 
 The first load builds the live Predictor and keeps an exported copy; a second load must come
 from that copy without building the model, and anything that changes the weights (here the

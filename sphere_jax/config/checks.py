@@ -146,7 +146,7 @@ def config_problems(config) -> list[str]:
   check("model.tsnet.head_mlp", lambda v: _int_tuple(v, length=2), "2 positive integers")
   for net in ("model.pointnet2", "model.tsnet"):
     problems += _pointnet_problems(config, net)
-  # The hard split corrupts depth its own way (data/synthetic/hard.py).
+  # The hard split corrupts depth its own way (synthetic/hard.py).
   if (
     _get(config, "data.synthetic.difficulty") == "hard"
     and _get(config, "data.synthetic.depth_noise") is True

@@ -159,7 +159,7 @@ def default_config() -> ml_collections.ConfigDict:
   c.data.synthetic.seed = 0
   c.data.synthetic.depth_noise = False
   # standard | hard (`python -m sphere_jax.cli.synthetic --difficulty`): the hard split adds
-  # occluders, sensor-like depth and imperfect detection masks (data/synthetic/hard.py), and is
+  # occluders, sensor-like depth and imperfect detection masks (synthetic/hard.py), and is
   # generated under its own root.
   c.data.synthetic.difficulty = "standard"
 

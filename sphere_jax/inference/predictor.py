@@ -7,7 +7,7 @@ The pipeline of the paper (§3.3, Inference) with VI-Net's test-time conventions
   -> R from anchors A ~ R O by Umeyama inside RANSAC.
 Point sampling is NumPy on the host (`data/eval_sampling.py`, the one test-time rule, shared
 with `evaluate.py`); everything after it is one jitted, batched function of six arrays
-(`INPUT_NAMES`), which `sphere_jax/export.py` also serialises.
+(`INPUT_NAMES`), which `inference/export.py` also serialises.
 
   predictor = Predictor.from_checkpoint("workdirs/synthetic")    # live: builds the Flax model
   predictor = load_exported("model.jaxexport")                   # the exported function

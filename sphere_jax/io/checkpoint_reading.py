@@ -2,7 +2,7 @@
 model's weights alone.
 
 Training (`train/checkpoint.py`, which saves and resumes the whole train state) and
-inference (`sphere_jax/inference.py`, which needs only the weights) share this module, so
+inference (`sphere_jax/inference/predictor.py`, which needs only the weights) share this module, so
 inference builds no optimizer and reads no Adam moments: `restore_weights` restores the
 `params`, `frozen` and `batch_stats` entries of the saved `TrainState` with orbax's partial
 restore (`PyTreeRestore(partial_restore=True)`: the saved tree's other entries are never read).

@@ -3,7 +3,7 @@ inside each jitted function (flax `examples/nnx_toy_examples/03_train_state.py`)
 
 The state is split by role: trainable parameters, frozen parameters (DINOv2, never updated,
 paper §3.1), BatchNorm statistics, and the RNG streams (Dropout's). Training
-(`train/state.py`) and inference (`sphere_jax/inference.py`) share these, so
+(`train/state.py`) and inference (`sphere_jax/inference/`) share these, so
 inference needs nothing of the training code.
 """
 

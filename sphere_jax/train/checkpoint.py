@@ -11,7 +11,7 @@ the damaged one and the file that failed (nothing is ever deleted); with an expl
 raises `CheckpointError` naming that file. A checkpoint that reads but holds other shapes than
 the config's model raises `CheckpointMismatchError` (an older checkpoint of the same run would
 not fit either, so there is no fallback). The reading side (those checks, errors and the
-fallback) is `sphere_jax/checkpoint_reading.py`, shared with inference's weights-only restore.
+fallback) is `sphere_jax/io/checkpoint_reading.py`, shared with inference's weights-only restore.
 """
 
 import os
