@@ -1,11 +1,13 @@
 """Tests of sphere_jax/train/metrics_log.py: metrics.jsonl, TensorBoard events, curves.png."""
 
 import json
-import struct
 
+import cv2
 import pytest
+from tensorboard.backend.event_processing.event_accumulator import IMAGES, EventAccumulator
+from tensorboard.plugins.hparams import metadata as hparams_metadata
 
-from sphere_jax.train import metrics_log, tensorboard
+from sphere_jax.train import metrics_log
 
 
 def _records(steps, **series):
@@ -63,42 +65,44 @@ def test_tick_label():
   assert got == ["0.3", "200000", "0.000075", "4e-07", "0"]
 
 
-def _read_events(path):
-  """(step, payload bytes) of each record, checking the framing with its checksums."""
-  data, out = open(path, "rb").read(), []
-  while data:
-    (n,) = struct.unpack("<Q", data[:8])
-    body = data[12 : 12 + n]
-    assert struct.unpack("<I", data[8:12])[0] == tensorboard.masked_crc32c(data[:8])
-    assert struct.unpack("<I", data[12 + n : 16 + n])[0] == tensorboard.masked_crc32c(body)
-    out.append(body)
-    data = data[16 + n :]
-  return out
+def _events(workdir):
+  accumulator = EventAccumulator(str(workdir), size_guidance={IMAGES: 0})
+  accumulator.Reload()
+  return accumulator
 
 
 def test_tensorboard_events_beside_metrics_jsonl_and_a_resume(tmp_path):
-  log = metrics_log.MetricsLog(str(tmp_path), tensorboard_events=True)
+  config = {"loss": {"name": "l2"}, "train": {"num_steps": 30}}
+  log = metrics_log.MetricsLog(str(tmp_path), tensorboard=True, hyperparameters=config)
   for step in (10, 20, 30):
     log.write(step, {"loss": 1.0 / step, "t": 0.25})
+  log.plot()
   log.close()
-  (first,) = tmp_path.glob("events.out.tfevents.*")
-  bodies = _read_events(first)
-  assert b"brain.Event:2" in bodies[0]
-  assert len(bodies) == 4 and all(b"\x0a\x04loss\x15" in b for b in bodies[1:])
-  # The float32 of each logged loss is in its event, after its tag (Value.simple_value).
-  for body, step in zip(bodies[1:], (10, 20, 30)):
-    assert struct.pack("<f", 1.0 / step) in body
+  events = _events(tmp_path)
+  assert sorted(events.Tags()["scalars"]) == ["train/loss", "train/t"]
+  assert [(e.step, e.value) for e in events.Scalars("train/loss")] == [
+    (s, pytest.approx(1.0 / s, rel=1e-7)) for s in (10, 20, 30)
+  ]
+  assert [e.step for e in events.Images(metrics_log.CURVES_TAG)] == [30]  # at the last step
+  (image,) = events.Images(metrics_log.CURVES_TAG)
+  png = cv2.imread(str(tmp_path / "curves.png"))
+  assert (image.height, image.width) == png.shape[:2]  # the figure of curves.png, same size
+  start = events.SummaryMetadata(hparams_metadata.SESSION_START_INFO_TAG).plugin_data.content
+  hparams = hparams_metadata.parse_session_start_info_plugin_data(start).hparams
+  assert hparams["loss.name"].string_value == "l2" and hparams["train.num_steps"].number_value == 30
 
-  resumed = metrics_log.MetricsLog(str(tmp_path), resume_step=20, tensorboard_events=True)
+  resumed = metrics_log.MetricsLog(str(tmp_path), resume_step=20, tensorboard=True)
   resumed.write(30, {"loss": 0.5, "t": 0.2})
   resumed.close()
   assert [r["step"] for r in resumed.read()] == [10, 20, 30]
   assert resumed.read()[-1]["loss"] == pytest.approx(0.5)
-  # The resumed run's file (or the same file, within one second) marks step 21 as a restart.
-  starts = [b for f in tmp_path.glob("events.out.tfevents.*") for b in _read_events(f)]
-  marker = b"\x10\x15" + b"\x3a\x02\x08\x01"  # step 21, session_log { status: START }
-  assert sum(marker in b for b in starts) == 1
   assert json.loads((tmp_path / "metrics.jsonl").read_text().splitlines()[-1])["step"] == 30
+  # TensorBoard shows what metrics.jsonl holds: the first run's 30 (and its plot) purged.
+  events = _events(tmp_path)
+  assert [(e.step, e.value) for e in events.Scalars("train/loss")] == [
+    (10, pytest.approx(0.1)), (20, pytest.approx(0.05)), (30, 0.5),
+  ]  # fmt: skip
+  assert events.Images(metrics_log.CURVES_TAG) == []
 
 
 def test_no_event_file_unless_asked(tmp_path):

@@ -149,3 +149,33 @@ def test_ap_curves_name_every_axis_with_its_unit(metrics):
   assert [t.get_text() for t in fig.axes[-1].get_legend().get_texts()][-1] == "mean"
   for ax in fig.axes:  # plain tick labels: no offset or scientific multiplier
     assert ax.xaxis.get_offset_text().get_text() == ax.yaxis.get_offset_text().get_text() == ""
+
+
+def test_evaluation_scalars_and_curves_go_to_tensorboard_at_the_step(metrics, tmp_path):
+  from tensorboard.backend.event_processing.event_accumulator import IMAGES, EventAccumulator
+
+  errs = report.NocsErrors(np.array([4.0, 6.0]), np.array([3.0, 5.0]))
+  report.write_tensorboard(metrics, str(tmp_path), 7, "eval_real", nocs_error=errs, title="x")
+  events = EventAccumulator(str(tmp_path), size_guidance={IMAGES: 0})
+  events.Reload()
+  value = lambda tag: [(e.step, e.value) for e in events.Scalars(tag)]
+  # The fixture's hand-known APs (see `metrics`): laptop 5deg2cm 50, every other class 100.
+  assert value("eval_real/5deg2cm/laptop") == [(7, 50.0)]
+  assert value("eval_real/5deg2cm/mug") == [(7, 100.0)]
+  assert value("eval_real/5deg2cm") == [(7, pytest.approx(550 / 6, rel=1e-7))]
+  assert value("eval_real/5deg5cm") == [(7, 100.0)]
+  assert value("eval_real/nocs_angle_deg") == [(7, 5.0)]  # the instances' mean angle
+  tags = set(events.Tags()["scalars"])
+  columns = report.PAPER_COLUMNS + report.CORRECTED_COLUMNS
+  assert tags == {f"eval_real/{c}" for c in columns} | {
+    f"eval_real/{c}/{name}" for c in columns for name in CLASSES
+  } | {"eval_real/nocs_angle_deg"}
+  assert [e.step for e in events.Images("eval_real/ap_curves")] == [7]
+
+
+def test_tensorboard_scalars_leave_out_a_class_without_ground_truth():
+  results = [_result(c, (0.1 * c, 0, 1.0), (0.1 * c, 0, 1.0)) for c in (1, 2)]
+  with pytest.warns(UserWarning, match="no GT instance"):
+    partial = nm.compute_metrics(results, CLASSES, ())
+  scalars = report.tensorboard_scalars(partial, ("IoU50",))
+  assert scalars == {"IoU50": 100.0, f"IoU50/{CLASSES[0]}": 100.0, f"IoU50/{CLASSES[1]}": 100.0}

@@ -57,7 +57,7 @@ def synthetic_root(base: str | None = None) -> str:
     [
       sys.executable,
       "-m",
-      "sphere_jax.synthetic",
+      "sphere_jax.cli.synthetic",
       *("--out", root, "--train", str(NUM_TRAIN), "--test", str(NUM_TEST)),
       *("--seed", str(DATA_SEED), "--workers", "1", "--train_models", "2", "--val_models", "2"),
     ],

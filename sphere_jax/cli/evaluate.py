@@ -10,6 +10,10 @@ The workdir's config.json is the run's whole config; `--config.a.b=V` overrides 
 (e.g. another test set). Without --step the newest checkpoint that reads is used (a damaged
 newer one is named in a warning and kept). The config is checked before any work; errors end
 with one short message (--traceback for the full trace).
+
+Unless the run's config.train.tensorboard is off, the metrics also go to the workdir's
+TensorBoard run at the checkpoint's step: eval/IoU50, eval/5deg2cm/mug, ..., and the image
+eval/ap_curves; a report written elsewhere (--out DIR) goes under eval_<DIR's name>/ instead.
 """
 
 import os
@@ -37,7 +41,8 @@ def define_flags(fv: flags.FlagValues, argv: list[str] | None = None) -> None:
                     flag_values=fv)  # fmt: skip
   flags.DEFINE_string(
     "out", None, "report folder: metrics.json, table.md, plots, results/ (default "
-    "<workdir>/eval; with --results: that folder)", flag_values=fv,
+    "<workdir>/eval, TensorBoard tags eval/...; elsewhere: eval_<its name>/...; with --results: "
+    "that folder)", flag_values=fv,
   )  # fmt: skip
   flags.DEFINE_integer("max_images", None, "evaluate only the first N test images",
                        flag_values=fv)  # fmt: skip
@@ -94,6 +99,8 @@ def evaluate_workdir(workdir: str, config, out_dir: str, step, max_images, overl
     nocs_error=errors,
     dataset=config.data.name,  # the paper's NOCS-error rows stand beside REAL275 runs only
   )
+  if config.train.get("tensorboard", True):
+    _write_tensorboard(workdir, out_dir, predictor.step, metrics, errors, max_images)
   if overlays:
     shown = [source[i] for i in range(min(overlays, stats.images))]
     results = []
@@ -109,6 +116,20 @@ def evaluate_workdir(workdir: str, config, out_dir: str, step, max_images, overl
       class_names=predictor.class_names,  # boxes labelled by class, beside the legend
     )
   return files
+
+
+def _write_tensorboard(workdir, out_dir, step, metrics, errors, max_images) -> None:
+  """The evaluation into the workdir's TensorBoard run, at the checkpoint's step."""
+  from sphere_jax.eval import report
+  from sphere_jax.io import tensorboard_events
+
+  if max_images is not None:  # a subset's APs are not the checkpoint's: never plotted as such
+    print("TensorBoard: not written (--max_images evaluates a subset of the test set)")
+    return
+  prefix = tensorboard_events.eval_prefix(workdir, out_dir)
+  title = os.path.basename(os.path.normpath(os.path.abspath(workdir))) + f" step {step}"
+  report.write_tensorboard(metrics, workdir, step, prefix, nocs_error=errors, title=title)
+  print(f"TensorBoard: {prefix}/... at step {step} in {workdir}")
 
 
 def evaluate_from_flags(fv: flags.FlagValues) -> int:

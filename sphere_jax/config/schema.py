@@ -205,8 +205,10 @@ def default_config() -> ml_collections.ConfigDict:
   c.train.log_every = 100
   c.train.checkpoint_every = 5000
   c.train.keep_checkpoints = 3
-  # Also write the logged scalars as TensorBoard event files beside metrics.jsonl.
-  c.train.tensorboard = False
+  # Also write TensorBoard events into the workdir (`tensorboard --logdir workdirs`): the logged
+  # scalars, the config as hyperparameters, the curves, and evaluate.py's metrics per evaluated
+  # checkpoint (sphere_jax/io/tensorboard_events.py). metrics.jsonl is written either way.
+  c.train.tensorboard = True
   # Rotation-only training (train/shared_ts.py): '' trains both networks; a finished training
   # workdir gives this run its t/s network, frozen (no t/s forward, loss or optimizer state).
   c.train.ts_from = ""

@@ -53,6 +53,7 @@ PUBLISHED_NOCS_ERRORS = {
 }
 
 Run = nocs_metrics.NocsMetrics | Mapping[str, Any]
+AP_CURVES_DPI = 100
 
 
 def headline_means(run: Run) -> dict[str, float]:
@@ -114,7 +115,7 @@ def plot_ap_curves(metrics: nocs_metrics.NocsMetrics, path: str, title: str | No
   sentinel, as VI-Net's `plot_mAP` draws them. Returns `path`.
   """
   fig = ap_curves_figure(metrics, title)
-  fig.savefig(path, dpi=100)
+  fig.savefig(path, dpi=AP_CURVES_DPI)
   return path
 
 
@@ -205,6 +206,45 @@ def nocs_error_table(rows: Mapping[str, NocsErrors | tuple[float, float]], digit
     angle, dist = value.mean() if isinstance(value, NocsErrors) else value
     body.append([name, _cell(angle, digits), _cell(dist, digits)])
   return _markdown(["Method", "Angle (deg)", "Distance (x100)"], body)
+
+
+def tensorboard_scalars(
+  metrics: nocs_metrics.NocsMetrics, columns: tuple[str, ...] = PAPER_COLUMNS + CORRECTED_COLUMNS
+) -> dict[str, float]:
+  """The headline APs in percent as TensorBoard scalars: {"IoU50": class mean, "IoU50/mug": the
+  class's, ...}; a class without ground truth (AP NaN, left out of the mean) is left out."""
+  headline = metrics.headline()
+  out = {}
+  for column in (c for c in columns if c in headline):
+    out[column] = headline[column]["mean"]
+    out |= {f"{column}/{name}": headline[column][name] for name in metrics.class_names}
+  return {k: v for k, v in out.items() if np.isfinite(v)}
+
+
+def write_tensorboard(
+  metrics: nocs_metrics.NocsMetrics,
+  logdir: str,
+  step: int,
+  prefix: str,
+  *,
+  nocs_error: NocsErrors | None = None,
+  title: str | None = None,
+) -> str:
+  """Appends an evaluation to `logdir`'s TensorBoard run at checkpoint `step`: the scalars of
+  `tensorboard_scalars` (+ the mean NOCS angle error) as `<prefix>/<name>` and the AP curves as
+  the image `<prefix>/ap_curves` (sphere_jax/io/tensorboard_events.py). Returns the event file."""
+  from sphere_jax.io import tensorboard_events
+
+  scalars = tensorboard_scalars(metrics)
+  if nocs_error is not None:
+    scalars["nocs_angle_deg"] = nocs_error.mean()[0]
+  writer = tensorboard_events.EventWriter(logdir)
+  try:
+    writer.scalars(step, scalars, prefix=prefix)
+    writer.figure(f"{prefix}/ap_curves", ap_curves_figure(metrics, title), step, dpi=AP_CURVES_DPI)
+  finally:
+    writer.close()
+  return writer.path
 
 
 MASKS = ("gt", "mrcnn")  # the detections a run was evaluated on

@@ -180,6 +180,8 @@ def class_names_of_config(config: ml_collections.ConfigDict) -> tuple[str, ...]:
 class Predictor(ImagePoser):
   """A trained SpherePose, ready for images. Build it with `from_checkpoint`."""
 
+  step: int | None = None  # the training step of the checkpoint `from_checkpoint` read
+
   def __init__(
     self,
     config: ml_collections.ConfigDict,
@@ -256,11 +258,13 @@ class Predictor(ImagePoser):
     sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
     target = dict(zip(checkpoint_reading.WEIGHT_ENTRIES, abstract))
     target = checkpoint_reading.abstract_like(target, sharding)
-    weights, _ = checkpoint_reading.restore_weights(
+    weights, found = checkpoint_reading.restore_weights(
       os.path.join(workdir, "checkpoints"), target, step=step
     )
     entries = (weights[name] for name in checkpoint_reading.WEIGHT_ENTRIES)
-    return cls(config, model_def, *entries, seed=seed)
+    predictor = cls(config, model_def, *entries, seed=seed)
+    predictor.step = int(found)
+    return predictor
 
   def lower(self, batch: Batch) -> jax.stages.Lowered:
     """The jitted function lowered for `batch`'s shapes (for benchmarks' compile figures)."""

@@ -9,7 +9,7 @@
      config's model, every checkpoint damaged) leaves the workdir as it found it. A fresh
      rotation-only run (`train.ts_from`) takes its frozen t/s network from that workdir here.
   5. The loop: jitted steps, logging (one progress bar with the latest scalars, metrics.jsonl,
-     optional TensorBoard events, curves.png), periodic async saves,
+     TensorBoard events unless train.tensorboard is off, curves.png), periodic async saves,
      and the non-finite guard (the run stops at the first bad step, naming it and the loss
      term; checkpoints on disk all predate it).
 
@@ -140,7 +140,8 @@ def train(
       workdir,
       resume_step=start if resume else None,
       enabled=is_lead,
-      tensorboard_events=bool(tc.get("tensorboard", False)),  # older workdirs lack the field
+      tensorboard=bool(tc.get("tensorboard", True)),
+      hyperparameters=config,
     )
   except BaseException:
     _close_quietly(*(x for x in (checkpointer, data_iter) if x is not None))
@@ -201,27 +202,33 @@ def _close_quietly(*things) -> None:
 
 
 def _finish(checkpointer, data_iter, log: MetricsLog, failed: bool) -> None:
-  """Waits for the last checkpoint, closes the data workers and event file, plots the curves.
+  """Waits for the last checkpoint, closes the data workers, plots the curves (curves.png and
+  their TensorBoard image), then closes the event file.
 
   After a failure every step is best-effort and silent (the original error propagates). After
   success the checkpoint's error is raised (a lost final checkpoint must be seen); curves.png is
   a convenience, so its failure is a one-line warning.
   """
   if failed:
-    _close_quietly(checkpointer, data_iter, log)
+    _close_quietly(checkpointer, data_iter)
     try:
       log.plot()
     except Exception:  # noqa: BLE001
       pass
+    _close_quietly(log)
     return
   try:
     checkpointer.close()
-  finally:
-    _close_quietly(data_iter, log)  # the TensorBoard file: flushed at every write already
+  except BaseException:
+    _close_quietly(data_iter, log)
+    raise
+  _close_quietly(data_iter)
   try:
     log.plot()
   except OSError as e:
     print(f"warning: could not write {log.plot_path}: {e}")
+  finally:
+    _close_quietly(log)  # the TensorBoard file: its last events flushed here
 
 
 def _check_finite(state: state_lib.TrainState, checkpointer: ckpt_lib.Checkpointer) -> None:

@@ -1,9 +1,11 @@
-"""Training metrics on disk: `metrics.jsonl`, optional TensorBoard events, and curves.png.
+"""Training metrics on disk: `metrics.jsonl`, TensorBoard events, and curves.png.
 
 The JSONL file is appended and flushed per line, so a crash loses nothing already logged; on
 resume, lines beyond the resumed step are dropped so the log matches the run it describes.
-With `tensorboard=True` the same scalars also go to an event file in the workdir
-(`tensorboard --logdir WORKDIR`), written without TensorFlow (train/tensorboard.py).
+With `tensorboard=True` (config.train.tensorboard, on by default) the same scalars go to
+the workdir's TensorBoard run as train/<name>, with the config as hyperparameters and the
+curves as the image train/curves (`tensorboard --logdir WORKDIR`; sphere_jax/io/
+tensorboard_events.py, which also purges a resumed run's dropped points from TensorBoard).
 """
 
 import json
@@ -15,7 +17,7 @@ from matplotlib import ticker
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from sphere_jax.train import tensorboard
+from sphere_jax.io import tensorboard_events
 
 # What each logged scalar is, for the plot: (panel title, y-axis label with its unit).
 # The loss terms are those of train/step.py `compute_losses`.
@@ -33,16 +35,29 @@ LOG_SCALE_KEYS = ("loss", "corr", "t", "s")
 # A log y axis only where the curve spans more than this factor: over less, log ticks are
 # all minor ones and read worse than a linear axis.
 LOG_SCALE_MIN_RANGE = 10.0
+PLOT_DPI = 80
+CURVES_TAG = f"{tensorboard_events.TRAIN}/curves"
 
 
 class MetricsLog:
+  """metrics.jsonl (+ TensorBoard events) of one training run in `workdir`.
+
+  Args:
+    workdir: the run's folder (created if needed).
+    resume_step: the step a resumed run starts from (None: a fresh run, the log restarts).
+    enabled: False writes nothing (the non-lead processes of a multi-host run).
+    tensorboard: also write the workdir's TensorBoard events.
+    hyperparameters: the run's config, written once as TensorBoard hyperparameters.
+  """
+
   def __init__(
     self,
     workdir: str,
     *,
     resume_step: int | None = None,
     enabled: bool = True,
-    tensorboard_events: bool = False,
+    tensorboard: bool = False,
+    hyperparameters=None,
   ):
     self.path = os.path.join(workdir, "metrics.jsonl")
     self.plot_path = os.path.join(workdir, "curves.png")
@@ -57,8 +72,10 @@ class MetricsLog:
       kept = [r for r in self.read() if r["step"] <= resume_step]
       with open(self.path, "w") as f:
         f.writelines(json.dumps(r) + "\n" for r in kept)
-    if tensorboard_events:
-      self.events = tensorboard.EventWriter(workdir, resume_step=resume_step)
+    if tensorboard:
+      self.events = tensorboard_events.EventWriter(workdir, resume_step=resume_step)
+      if hyperparameters is not None:
+        self.events.hyperparameters(hyperparameters)
 
   def write(self, step: int, metrics: dict) -> None:
     if not self.enabled:
@@ -67,7 +84,8 @@ class MetricsLog:
     with open(self.path, "a") as f:
       f.write(json.dumps(record) + "\n")
     if self.events is not None:
-      self.events.scalars(record["step"], {k: v for k, v in record.items() if k != "step"})
+      values = {k: v for k, v in record.items() if k != "step"}
+      self.events.scalars(record["step"], values, prefix=tensorboard_events.TRAIN)
 
   def read(self) -> list[dict]:
     if not os.path.exists(self.path):
@@ -81,15 +99,18 @@ class MetricsLog:
       self.events = None
 
   def plot(self) -> None:
-    """Plots every logged metric against the step into curves.png (one panel per metric)."""
+    """Plots every logged metric against the step into curves.png (one panel per metric), and
+    into TensorBoard (the image train/curves at the last logged step) while events are open."""
     records = self.read()
     if not self.enabled or not records:
       return
     run = os.path.basename(os.path.abspath(os.path.dirname(self.path)))
     fig = plot_curves(records, title=f"Training curves of {run} (metrics.jsonl)")
     tmp = self.plot_path + ".tmp.png"
-    fig.savefig(tmp, dpi=80)
+    fig.savefig(tmp, dpi=PLOT_DPI)
     os.replace(tmp, self.plot_path)
+    if self.events is not None:
+      self.events.figure(CURVES_TAG, fig, records[-1]["step"], dpi=PLOT_DPI)
 
 
 def plot_curves(records: list[dict], title: str | None = None) -> Figure:
