@@ -33,20 +33,18 @@ import sys
 import tempfile
 import time
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from absl import flags  # noqa: E402
 
-from benchmarks import old_new, parts  # noqa: E402  (variants; per-component, scaling parts)
+from benchmarks import old_new  # noqa: E402  (the variants; imports no JAX)
 from sphere_jax import command_line  # noqa: E402
 from sphere_jax.data.types import Batch  # noqa: E402
-from sphere_jax.models.spherepose import count_params  # noqa: E402
-from sphere_jax.train import state as state_lib  # noqa: E402
-from sphere_jax.train import step as step_lib  # noqa: E402
+
+# JAX, Flax and the model are imported inside the functions that run them, so `--help` answers
+# in a fraction of a second instead of after JAX's 3-10 s import (tests/test_cli.py holds it).
 
 PARTS = ("matmul", "train", "infer", "components", "scaling", "attention", "pipeline")
 PAPER_CONFIG = os.path.join(os.path.dirname(os.path.dirname(__file__)), "configs", "real275.py")
@@ -120,6 +118,11 @@ def compiled_figures(compiled) -> dict:
 
 
 def bench_matmul(quick: bool) -> dict:
+  import jax
+  import jax.numpy as jnp
+
+  from benchmarks import parts
+
   n = 1024 if quick else (8192 if jax.default_backend() == "gpu" else 2048)
   a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32)
   dot = jax.jit(jnp.dot)
@@ -131,6 +134,11 @@ class Variant:
   """One variant's model, train state, compiled train step and predictor."""
 
   def __init__(self, name: str, config, batch: int):
+    import jax
+
+    from sphere_jax.models.spherepose import count_params
+    from sphere_jax.train import state as state_lib
+
     self.name = name
     self.config = old_new.variant_config(config, name)
     model = state_lib.build_model(self.config)
@@ -143,6 +151,10 @@ class Variant:
 
 def train_figures(v: Variant) -> dict:
   """Compiles v's train step; its XLA figures (the timing is `train_one_step`'s)."""
+  import jax
+
+  from sphere_jax.train import step as step_lib
+
   step = step_lib.make_train_step(v.model_def, v.optimizer, v.config)
   start = time.perf_counter()
   v.train_step = step.lower(v.state, v.data).compile()
@@ -154,6 +166,8 @@ def train_figures(v: Variant) -> dict:
 
 
 def train_one_step(v: Variant) -> None:
+  import jax
+
   v.state, metrics = v.train_step(v.state, v.data)
   jax.block_until_ready(metrics)
 
@@ -245,6 +259,10 @@ def define_flags(fv: flags.FlagValues, argv: list[str] | None = None) -> None:
 
 
 def bench(fv: flags.FlagValues) -> int:
+  import jax
+
+  from benchmarks import parts
+
   config = fv.config.copy_and_resolve_references()
   if not config.model.dinov2.checkpoint:
     config.model.dinov2.allow_random = True  # timing only: random ViT weights cost the same

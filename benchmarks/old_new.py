@@ -15,9 +15,6 @@ import time
 from collections.abc import Callable
 
 import numpy as np
-from flax import nnx
-
-from sphere_jax.models import dinov2
 
 VARIANTS = ("old", "scan", "segment")
 
@@ -33,8 +30,14 @@ def variant_config(config, name: str):
   return c
 
 
-def apply_variant_to_model(model: nnx.Module, name: str) -> None:
-  """What the config does not hold: only the 'scan' variant scans DINOv2's blocks."""
+def apply_variant_to_model(model, name: str) -> None:
+  """What the config does not hold: only the 'scan' variant scans DINOv2's blocks (of the
+  `nnx.Module` model)."""
+  # Imported here: bench.py's --help imports this module and must not wait for JAX.
+  from flax import nnx
+
+  from sphere_jax.models import dinov2
+
   for _, module in nnx.iter_modules(model):
     if isinstance(module, dinov2.DinoV2):
       module.scan = name == "scan"

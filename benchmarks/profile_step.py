@@ -27,7 +27,6 @@ import sys
 import tempfile
 import time
 
-import jax
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -36,31 +35,36 @@ from absl import flags  # noqa: E402
 
 from benchmarks.bench import fake_batch  # noqa: E402
 from sphere_jax import command_line  # noqa: E402
-from sphere_jax.models import encoder, pointnet2, spherepose, tsnet  # noqa: E402
-from sphere_jax.train import state as state_lib  # noqa: E402
-from sphere_jax.train import step as step_lib  # noqa: E402
+
+# JAX and the model are imported where they run, so `--help` answers at once.
 
 USAGE = """\
 Per-module profile of the jitted train step (forward and backward), from a jax.profiler trace.
 usage: python benchmarks/profile_step.py [--config=FILE[:ARG]] [--batch=B] [--steps=S] [--top=K]"""
 
-# (class, method): the scopes ops are grouped by.
-SCOPED = (
-  (spherepose.SpherePose, "__call__"),
-  (spherepose.SpherePose, "point_features"),
-  (encoder.EncoderLayer, "__call__"),
-  (pointnet2.SetAbstractionMSG, "__call__"),
-  (pointnet2.FeaturePropagation, "__call__"),
-  (tsnet.Head, "__call__"),
-  (tsnet.TSNet, "__call__"),
-)
+
+def scoped_methods() -> tuple:
+  """(class, method): the scopes ops are grouped by."""
+  from sphere_jax.models import encoder, pointnet2, spherepose, tsnet
+
+  return (
+    (spherepose.SpherePose, "__call__"),
+    (spherepose.SpherePose, "point_features"),
+    (encoder.EncoderLayer, "__call__"),
+    (pointnet2.SetAbstractionMSG, "__call__"),
+    (pointnet2.FeaturePropagation, "__call__"),
+    (tsnet.Head, "__call__"),
+    (tsnet.TSNet, "__call__"),
+  )
 
 
 @contextlib.contextmanager
 def named_scopes():
-  """Wraps each SCOPED method in `jax.named_scope('Class.method')` while the step is traced."""
+  """Wraps each scoped method in `jax.named_scope('Class.method')` while the step is traced."""
+  import jax
+
   saved = []
-  for cls, name in SCOPED:
+  for cls, name in scoped_methods():
     original = getattr(cls, name)
 
     @functools.wraps(original)
@@ -98,6 +102,8 @@ def op_table(hlo_text: str) -> dict[str, tuple[str, str]]:
 
 def thunk_times(trace_dir: str) -> collections.Counter:
   """Total ns per executed op name on XLA's CPU worker threads (both threads summed)."""
+  import jax
+
   paths = sorted(glob.glob(os.path.join(trace_dir, "**", "*.xplane.pb"), recursive=True))
   if not paths:
     raise RuntimeError(f"profile_step: no trace written under {trace_dir}")
@@ -138,6 +144,11 @@ def define_flags(fv: flags.FlagValues, argv: list[str] | None = None) -> None:
 
 
 def profile(fv: flags.FlagValues) -> int:
+  import jax
+
+  from sphere_jax.train import state as state_lib
+  from sphere_jax.train import step as step_lib
+
   config = fv.config.copy_and_resolve_references()
   config.model.dinov2.allow_random = True  # timing only
   batch = fv.batch or config.train.batch_size

@@ -13,6 +13,7 @@ import numpy as np
 import train_worker
 from absl import flags
 
+from sphere_jax.cli import TOOLS
 from sphere_jax.config import NOCS_CATEGORIES
 
 HEADLINE = ("IoU25", "IoU50", "IoU75", "5deg2cm", "5deg5cm", "10deg2cm", "10deg5cm")
@@ -30,19 +31,32 @@ COMMANDS = [
   ["train.py"],
   ["evaluate.py"],
   ["predict.py"],
-  ["-m", "sphere_jax.cli.synthetic"],
-  ["-m", "sphere_jax.cli.prepare"],
-  ["-m", "sphere_jax.cli.build_records"],
-  ["-m", "sphere_jax.cli.summary"],
-  ["-m", "sphere_jax.cli.study"],
-  ["-m", "sphere_jax.cli.export"],
-  ["-m", "sphere_jax.cli.config"],
-  ["-m", "sphere_jax.cli.dinov2_check"],
+  *(["-m", f"sphere_jax.cli.{tool}"] for tool in TOOLS),
   ["-m", "sphere_jax.config"],
   ["benchmarks/bench.py"],
+  ["benchmarks/bench_inference.py"],
   ["benchmarks/bench_pipeline.py"],
   ["benchmarks/bench_synthetic.py"],
+  ["benchmarks/profile_step.py"],
 ]
+# Runs `python COMMAND --help` in this process (a script by path, a module by name), then says
+# on stderr whether JAX was imported: --help must answer before JAX's 3-10 s import.
+HELP_PROBE = """
+import runpy, sys
+args = sys.argv[1:]
+target = args[1] if args[0] == "-m" else args[0]
+sys.argv = [target, "--help"]
+status = 0
+try:
+  if args[0] == "-m":
+    runpy.run_module(target, run_name="__main__", alter_sys=True)
+  else:
+    runpy.run_path(target, run_name="__main__")
+except SystemExit as e:
+  status = e.code or 0
+print("jax imported:", "jax" in sys.modules, file=sys.stderr)
+sys.exit(status)
+"""
 _FLAG_LINE = re.compile(r"^  (--\S+)(.*)$")
 
 
@@ -73,7 +87,7 @@ def test_help_faults_catches_what_it_should():
   assert "no one-line description + usage line at the top" in _help_faults("long docstring\n")
 
 
-def test_every_command_has_a_short_help_with_every_flag_explained():
+def test_every_command_has_a_short_help_with_every_flag_explained_and_no_jax_import():
   env = dict(os.environ, JAX_PLATFORMS="cpu")
   faults = {}
   for command in COMMANDS:
@@ -82,10 +96,12 @@ def test_every_command_has_a_short_help_with_every_flag_explained():
     ):
       faults[command[0]] = ["missing"]
       continue
-    done = subprocess.run([sys.executable, *command, "--help"], cwd=train_worker.REPO_ROOT,
+    done = subprocess.run([sys.executable, "-c", HELP_PROBE, *command], cwd=train_worker.REPO_ROOT,
                           env=env, capture_output=True, text=True, timeout=120)  # fmt: skip
     problems = [] if done.returncode == 0 else [f"exit status {done.returncode}: {done.stderr}"]
     problems += _help_faults(done.stdout)
+    if done.stderr.splitlines()[-1:] != ["jax imported: False"]:
+      problems.append(f"--help imported JAX (or said nothing of it): {done.stderr[-300:]}")
     if problems:
       faults[" ".join(command)] = problems
   assert faults == {}

@@ -29,5 +29,7 @@ def test_tiny_step_profile_names_the_modules(capsys):
                 "SpherePose.__call__ > EncoderLayer.__call__ bwd"):  # fmt: skip
     assert scope in out, out
   # The wrappers are gone after the run.
-  assert profile_step.tsnet.TSNet.__call__.__name__ == "__call__"
-  assert not hasattr(profile_step.tsnet.TSNet.__call__, "__wrapped__")
+  from sphere_jax.models import tsnet
+
+  assert tsnet.TSNet.__call__.__name__ == "__call__"
+  assert not hasattr(tsnet.TSNet.__call__, "__wrapped__")
