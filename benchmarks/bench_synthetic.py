@@ -9,7 +9,6 @@ plus a single-process breakdown of one image's cost (render, labels, files).
 """
 
 import shutil
-import sys
 import tempfile
 import time
 
@@ -63,20 +62,14 @@ def define_flags(fv: flags.FlagValues, argv: list[str] | None = None) -> None:
 
 
 def bench(fv: flags.FlagValues) -> int:
+  from sphere_jax import progress
   from sphere_jax.synthetic import dataset
 
   out = tempfile.mkdtemp(prefix="bench_synthetic_")
   total = fv.train + fv.test
   start = time.perf_counter()
-  first = {}
-
-  def progress(done, _):
-    now = time.perf_counter()
-    first.setdefault("t", now)  # the first image marks the end of start-up and model export
-    if done % 20 == 0 or done == total:
-      rate = (done - 1) / max(now - first["t"], 1e-9)
-      print(f"\r  {done}/{total} images, {rate:.1f} images/s", end="", file=sys.stderr, flush=True)
-
+  # The first image marks the end of start-up and model export (the reporter's `started`).
+  reporter = progress.Reporter("synthetic", "image", every=20)
   try:
     dataset.generate(
       out,
@@ -85,13 +78,13 @@ def bench(fv: flags.FlagValues) -> int:
       seed=fv.seed,
       depth_noise=fv.depth_noise,
       workers=fv.workers,
-      progress=progress,
+      progress=reporter,
     )
   finally:
     wall = time.perf_counter() - start
+    reporter.close()
     shutil.rmtree(out, ignore_errors=True)
-  print(file=sys.stderr)
-  setup = first["t"] - start
+  setup = reporter.started - start
   rate = (total - 1) / max(wall - setup, 1e-9)
   print(
     f"{total} images with {fv.workers} workers in {wall:.1f} s: {rate:.1f} images/s "

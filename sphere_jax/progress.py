@@ -11,6 +11,7 @@ warnings and errors.
 import math
 import os
 import sys
+import time
 from collections.abc import Iterable, Iterator, Mapping
 from typing import TextIO
 
@@ -102,6 +103,38 @@ class Progress:
 
   def __exit__(self, *exc) -> None:
     self.close()
+
+
+class Reporter:
+  """A `progress(done, total)` callback, the form the library's long writers report in
+  (`synthetic.generate`, `records.write_records`), drawn as one Progress bar with its rate.
+
+  The bar opens at the first report (when the total is known); every `every` units and at the
+  last one, the rate since that first report (start-up left out) rides on the bar, or is one
+  plain line off a terminal (`synthetic 50/1300: images/s 12.3`). Call `close()` after the work.
+  `started` is the `time.perf_counter()` of the first report (None before it).
+  """
+
+  def __init__(self, desc: str, unit: str, every: int, *, enabled: bool = True):
+    self.desc, self.unit, self.every, self.enabled = desc, unit, every, enabled
+    self._bar: Progress | None = None
+    self._done = 0
+    self.started: float | None = None
+
+  def __call__(self, done: int, total: int) -> None:
+    now = time.perf_counter()
+    if self._bar is None:
+      self._bar = Progress(total, desc=self.desc, unit=self.unit, enabled=self.enabled)
+      self.started = now
+    self._bar.update(done - self._done)
+    self._done = done
+    if done == total or done % self.every == 0:
+      rate = (done - 1) / max(now - self.started, 1e-9)
+      self._bar.set_scalars(done, {f"{self.unit}s/s": rate})
+
+  def close(self) -> None:
+    if self._bar is not None:
+      self._bar.close()
 
 
 def track[T](

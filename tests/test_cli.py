@@ -168,6 +168,18 @@ def test_synthetic_cli_defaults_make_the_default_configs_dataset():
   assert fv.val_models == defaults["val_models"].default
 
 
+def test_synthetic_cli_writes_plain_lines_into_redirected_output(tmp_path):
+  """stdout and stderr to pipes (a log file, a Slurm job): one line per report, no carriage
+  returns (the progress module draws its bar only on a terminal)."""
+  done = _python("-m", "sphere_jax.cli.synthetic", "--out", str(tmp_path / "d"), "--train", "2",
+                 "--test", "1", "--workers", "1", "--train_models", "1", "--val_models", "1",
+                 cwd=train_worker.REPO_ROOT, timeout=120)  # fmt: skip
+  assert done.returncode == 0, done.stderr
+  assert "\r" not in done.stdout and "\r" not in done.stderr
+  assert re.search(r"^synthetic 3/3: images/s [0-9.]+$", done.stdout, re.M), done.stdout
+  assert done.stderr == ""
+
+
 def test_train_refuses_a_workdir_with_checkpoints(tmp_path):
   workdir = tmp_path / "run"
   os.makedirs(workdir / "checkpoints" / "500")

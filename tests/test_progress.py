@@ -75,3 +75,45 @@ def test_a_terminal_of_unknown_size_still_shows_the_bar():
     drawn = os.read(master, 65536).decode()
   os.close(master)
   assert "train" in drawn and "2/4" in drawn and "loss=0.5" in drawn
+
+
+def test_a_reporter_draws_done_total_callbacks_as_plain_lines_with_the_rate(capsys, monkeypatch):
+  clock = iter([10.0, 11.0, 12.0, 13.0, 14.0])  # the first report after 10 s of start-up
+  monkeypatch.setattr(progress.time, "perf_counter", lambda: next(clock))
+  reporter = progress.Reporter("synthetic", "image", every=2)
+  for done in range(1, 6):
+    reporter(done, 5)
+  reporter.close()
+  out, err = capsys.readouterr()
+  # One unit a second since the first report; every 2nd report and the last.
+  assert out.splitlines() == [
+    "synthetic 2/5: images/s 1.000",
+    "synthetic 4/5: images/s 1.000",
+    "synthetic 5/5: images/s 1.000",
+  ]
+  assert err == "" and reporter.started == 10.0
+
+
+def test_no_tool_writes_carriage_returns_but_the_progress_bar():
+  """A redrawn line (`print("\\r...", end="")`) in a log file is a run of fragments: progress
+  goes through sphere_jax/progress.py, which draws a bar only on a terminal. Finds every
+  print(...) or .write(...) whose arguments hold a string with a carriage return."""
+  import ast
+  import pathlib
+
+  repo = pathlib.Path(__file__).resolve().parent.parent
+  files = [*repo.glob("*.py"), *(repo / "sphere_jax").rglob("*.py")]
+  files += [*(repo / "benchmarks").glob("*.py"), *(repo / "scripts").glob("*.py")]
+  assert len(files) > 50
+  found = []
+  for path in files:
+    if path == repo / "sphere_jax" / "progress.py":
+      continue
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+      func = getattr(node, "func", None)
+      name = getattr(func, "id", None) or getattr(func, "attr", None)
+      if isinstance(node, ast.Call) and name in ("print", "write"):
+        strings = [n.value for a in node.args for n in ast.walk(a) if isinstance(n, ast.Constant)]
+        if any(isinstance(v, str) and "\r" in v for v in strings):
+          found.append(f"{path.relative_to(repo)}:{node.lineno}")
+  assert found == []

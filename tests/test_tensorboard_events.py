@@ -179,7 +179,9 @@ def test_eval_prefix(tmp_path, out, prefix):
 
 
 @pytest.mark.slow
-def test_a_default_train_then_evaluate_writes_training_and_evaluation_events(tmp_path_factory):
+def test_a_default_train_then_evaluate_writes_training_and_evaluation_events(
+  tmp_path_factory, capfd
+):
   """train.py (the tiny config: train.tensorboard left at its default), then `evaluate.py
   --workdir`: one TensorBoard run with train/ and eval/ scalars, the config and both plots."""
   from sphere_jax.cli import evaluate
@@ -188,6 +190,9 @@ def test_a_default_train_then_evaluate_writes_training_and_evaluation_events(tmp
   workdir = str(tmp_path_factory.mktemp("tb") / "run")
   shutil.copytree(train_worker.trained_workdir(base), workdir)  # the shared run stays as it is
   assert evaluate.main(["--workdir", workdir, "--overlays", "0"]) == 0
+  out, err = capfd.readouterr()
+  assert "TensorBoard: eval/... at step 8" in out
+  assert "\r" not in out + err  # redirected output: no progress-bar fragments
 
   events = _read(workdir)
   logged = [json.loads(line) for line in open(os.path.join(workdir, "metrics.jsonl"))]

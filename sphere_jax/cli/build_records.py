@@ -11,8 +11,6 @@ changed) unless --overwrite is given.
 """
 
 import os
-import sys
-import time
 
 from absl import flags
 
@@ -40,6 +38,7 @@ def define_flags(fv: flags.FlagValues, argv: list[str] | None = None) -> None:
 
 def build_from_flags(fv: flags.FlagValues) -> int:
   from sphere_jax import config as config_lib
+  from sphere_jax import progress
   from sphere_jax.data import datasets, records
 
   config = fv.config
@@ -56,18 +55,15 @@ def build_from_flags(fv: flags.FlagValues) -> int:
     except ValueError as e:
       if not fv.overwrite:
         raise ValueError(f"{e}\n(or pass --overwrite to rewrite them)") from None
-  start = time.time()
-
-  def progress(done, total):
-    if done == total or done % 200 == 0:
-      rate = done / max(time.time() - start, 1e-9)
-      print(f"\r{fv.out}: {done}/{total} instances, {rate:.0f}/s", end="", file=sys.stderr)
-
-  info = datasets.write_config_records(
-    config, fv.out, shard_size=fv.shard_size, limit=fv.limit, progress=progress,
-    fingerprint=now,
-  )  # fmt: skip
-  print(f"\nwrote {info['num_records']} records ({info['skipped']} skipped) to {fv.out}")
+  reporter = progress.Reporter("records", "instance", every=200)
+  try:
+    info = datasets.write_config_records(
+      config, fv.out, shard_size=fv.shard_size, limit=fv.limit, progress=reporter,
+      fingerprint=now,
+    )  # fmt: skip
+  finally:
+    reporter.close()
+  print(f"wrote {info['num_records']} records ({info['skipped']} skipped) to {fv.out}")
   return 0
 
 

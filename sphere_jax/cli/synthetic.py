@@ -5,7 +5,6 @@ DEFAULT_TRAIN train and DEFAULT_TEST test images from seed DEFAULT_SEED, standar
 no depth noise (tests/test_cli.py keeps them equal to that config's data.synthetic).
 """
 
-import sys
 import time
 
 from absl import flags
@@ -43,32 +42,28 @@ def define_flags(fv: flags.FlagValues, argv: list[str] | None = None) -> None:
 
 
 def generate_from_flags(fv: flags.FlagValues) -> int:
+  from sphere_jax import progress
   from sphere_jax.synthetic.dataset import generate
 
   start = time.time()
-  first = []
-
-  def progress(done, total):
-    now = time.time()
-    if not first:
-      first.append(now)  # start-up (worker spawn, model export) ends with the first image
-    if done == total or done % 50 == 0:
-      rate = (done - 1) / max(now - first[0], 1e-9)
-      print(f"\r{done}/{total} images, {rate:.1f} images/s", end="", file=sys.stderr, flush=True)
-
-  info = generate(
-    fv.out,
-    fv.train,
-    fv.test,
-    seed=fv.seed,
-    depth_noise=fv.depth_noise,
-    workers=fv.workers,
-    train_models=fv.train_models,
-    val_models=fv.val_models,
-    progress=progress,
-    difficulty=fv.difficulty,
-  )
-  print(file=sys.stderr)
+  # The bar (plain lines where stderr is not a terminal); its rate starts at the first image,
+  # after the start-up (worker spawn, model export).
+  reporter = progress.Reporter("synthetic", "image", every=50)
+  try:
+    info = generate(
+      fv.out,
+      fv.train,
+      fv.test,
+      seed=fv.seed,
+      depth_noise=fv.depth_noise,
+      workers=fv.workers,
+      train_models=fv.train_models,
+      val_models=fv.val_models,
+      progress=reporter,
+      difficulty=fv.difficulty,
+    )
+  finally:
+    reporter.close()
   print(
     f"wrote {fv.out}: {info['num_images']} images, labelled instances "
     f"{info['labelled_instances']} in {time.time() - start:.1f} s"
