@@ -200,6 +200,46 @@ def test_tables_and_plot_are_written(tmp_path):
   assert json.load(open(os.path.join(out, "table.json")))["splits"]["test"]["loss.name=l1"]
 
 
+def test_study_png_labels_its_axes_and_marks_failed_and_missing_runs(tmp_path):
+  out = str(tmp_path / "study")
+  study, _ = plan.make_plan(_base_file(tmp_path), [], ["loss=l1,l2,smooth_l1"], [1, 2], False)
+  per_class = {m: {c: 50.0 for c in CLASSES} for m in ("5deg2cm", "10deg5cm", "IoU75")}
+  names = {}
+  for run in plan.runs_of(study):
+    names.setdefault(run.variant, []).append(run.name)
+  (l1, l2, smooth) = names.values()
+  for name in (*l1, l2[0]):
+    _write_run(os.path.join(out, name), per_class, 20.0, [60.0])
+  # l2's seed 2 failed (train.py exited 1, no metrics); smooth_l1 has not run at all.
+  os.makedirs(os.path.join(out, l2[1]))
+  with open(os.path.join(out, l2[1], execute.RUN_RECORD), "w") as f:
+    json.dump({"attempts": [{"phase": "train", "wall_s": 3.0, "rc": 1}]}, f)
+  result = table.aggregate(out, plan.runs_of(study), [execute.DEFAULT_SPLIT])
+  rows = result["splits"]["test"]
+  assert [rows[v]["failed_seeds"] for v in rows] == [[], [2], []]
+  assert "| `loss.name=l2` | 1/2 (1 failed) |" in table.markdown(result, study)
+
+  fig = table.figure(result)
+  axes = [ax for ax in fig.axes if ax.get_title()]
+  assert [ax.get_ylabel() for ax in axes] == ["class-mean AP (%)"] * 3 + [
+    "mean NOCS angle error (degrees)", "wall time (minutes)",
+  ]  # fmt: skip
+  for ax in axes:
+    marks = {}
+    for line in ax.get_lines():
+      if line.get_label() in (table.FAILED_LABEL, table.PENDING_LABEL):
+        marks.setdefault(line.get_label(), []).extend(line.get_xdata())
+    # Variant 1 (l2): one red cross; variant 2 (smooth_l1): its two seeds, side by side.
+    assert marks[table.FAILED_LABEL] == [1.0]
+    assert sorted(marks[table.PENDING_LABEL]) == pytest.approx([1.91, 2.09])
+    failed = [line for line in ax.get_lines() if line.get_label() == table.FAILED_LABEL][0]
+    assert failed.get_marker() == "x" and failed.get_color() == "tab:red"
+  (legend,) = fig.legends
+  assert [t.get_text() for t in legend.get_texts()] == [
+    table.BAR_LABEL, table.SEED_LABEL, table.FAILED_LABEL, table.PENDING_LABEL,
+  ]  # fmt: skip
+
+
 FAKE_PYTHON = """#!{python}
 import json, os, sys
 script, args = os.path.basename(sys.argv[1]), sys.argv[2:]

@@ -25,6 +25,15 @@ EXTRA_AP_METRICS = ("IoU25", "IoU50", "5deg5cm", "10deg2cm")
 NOCS_ANGLE = "nocs_angle_deg"
 WALL = "wall_min"
 HEADERS = {NOCS_ANGLE: "NOCS angle err. (deg)", WALL: "wall (min)"}
+# study.png's y axes: the APs are class means in percent.
+Y_LABELS = {NOCS_ANGLE: "mean NOCS angle error (degrees)", WALL: "wall time (minutes)"}
+AP_Y_LABEL = "class-mean AP (%)"
+# study.png's legend: the bars, the seeds' dots, and the marks of runs without metrics.
+BAR_LABEL = "variant mean ± std over seeds"
+SEED_LABEL = "one seed"
+FAILED_LABEL = "failed run (no metrics)"
+PENDING_LABEL = "run without metrics yet"
+LEGEND_ORDER = (BAR_LABEL, SEED_LABEL, FAILED_LABEL, PENDING_LABEL)
 # What a rotation-only run (`train.ts_from`) records of its frozen t/s network
 # (sphere_jax/train/shared_ts.py RECORD; not imported: the table needs no JAX).
 TS_RECORD = "ts_from.json"
@@ -63,6 +72,13 @@ def run_values(workdir: str, split: execute.EvalSplit) -> dict | None:
   out[WALL] = {"mean": None if seconds is None else seconds / 60.0}
   out["interrupted_attempts"] = interrupted
   return out
+
+
+def failed(workdir: str) -> bool:
+  """The study's last attempt of this run (`study_run.json`) finished with a non-zero status."""
+  record = execute.read_json_or_none(os.path.join(workdir, execute.RUN_RECORD)) or {}
+  attempts = record.get("attempts", [])
+  return bool(attempts) and attempts[-1].get("rc") not in (None, 0)
 
 
 def summarise(values: Sequence[float | None]) -> dict:
@@ -104,6 +120,11 @@ def aggregate(out: str, runs: Sequence[RunSpec], splits: Sequence[execute.EvalSp
         "overrides": [list(o) for o in members[0].overrides],
         "seeds": sorted(per_seed),
         "evaluated_seeds": sorted(done),
+        # Not evaluated because the study's last attempt of the run (train or evaluate) failed;
+        # the other missing seeds are still to run (or were interrupted).
+        "failed_seeds": sorted(
+          r.seed for r in members if r.seed not in done and failed(os.path.join(out, r.name))
+        ),
         "interrupted_attempts": sum(v["interrupted_attempts"] for v in done.values()),
         "metrics": metrics,
       }
@@ -118,6 +139,13 @@ def _cell(stats: dict, digits: int = 1) -> str:
   if stats["std"] is not None:
     text += f" ± {stats['std']:.{digits}f} ({stats['min']:.{digits}f}–{stats['max']:.{digits}f})"
   return text
+
+
+def _seeds_cell(row: dict) -> str:
+  """'2/3' evaluated of the variant's seeds, '1/3 (2 failed)' when runs failed."""
+  text = f"{len(row['evaluated_seeds'])}/{len(row['seeds'])}"
+  failures = len(row.get("failed_seeds", []))
+  return text + (f" ({failures} failed)" if failures else "")
 
 
 def _markdown(header: list[str], rows: list[list[str]]) -> list[str]:
@@ -141,7 +169,7 @@ def markdown(table: dict, plan: dict) -> str:
   for split, rows in table["splits"].items():
     cols = [*AP_METRICS, NOCS_ANGLE, WALL]
     body = [
-      [f"`{v}`", f"{len(r['evaluated_seeds'])}/{len(r['seeds'])}"]
+      [f"`{v}`", _seeds_cell(r)]
       + [_cell(r["metrics"][c]["mean"], 2 if c == NOCS_ANGLE else 1) for c in cols]
       for v, r in rows.items()
     ]
@@ -182,10 +210,21 @@ def _ts_lines(records: dict, total: int) -> list[str]:
 
 
 def plot(table: dict, path: str) -> str:
-  """Bar chart per metric (rows: splits): bars = variant means, error bars = std, dots = seeds."""
+  """Writes `figure(table)` to `path` (study.png); returns `path`."""
+  figure(table).savefig(path, dpi=90)
+  return path
+
+
+def figure(table: dict) -> Figure:
+  """Bar chart per metric (rows: splits): bars = variant means, error bars = std, dots = seeds.
+
+  A variant's failed runs (`failed_seeds`) are red crosses and its runs without metrics yet
+  (not evaluated, or interrupted) grey circles, each at the foot of its column, so a missing or
+  low bar is never read as a measured one; the figure's legend names every mark.
+  """
   cols = [*AP_METRICS, NOCS_ANGLE, WALL]
   splits = list(table["splits"].items())
-  fig = Figure(figsize=(3.2 * len(cols), 3.2 * len(splits) + 0.8))
+  fig = Figure(figsize=(3.2 * len(cols), 3.2 * len(splits) + 1.2))
   FigureCanvasAgg(fig)
   axes = fig.subplots(len(splits), len(cols), squeeze=False)
   for row, (split, rows) in enumerate(splits):
@@ -195,16 +234,40 @@ def plot(table: dict, path: str) -> str:
       stats = [rows[v]["metrics"][metric]["mean"] for v in names]
       means = [np.nan if s["mean"] is None else s["mean"] for s in stats]
       errs = [0.0 if s["std"] is None else s["std"] for s in stats]
-      ax.bar(x, means, yerr=errs, capsize=3, color="tab:blue", alpha=0.7)
+      ax.bar(x, means, yerr=errs, capsize=3, color="tab:blue", alpha=0.7, label=BAR_LABEL)
       for i, s in enumerate(stats):
         seeds = [v for v in s["values"].values() if v is not None]
-        ax.plot([i] * len(seeds), seeds, "k.", markersize=4)
+        ax.plot([i] * len(seeds), seeds, "k.", markersize=4, label=SEED_LABEL)
+      _mark_missing(ax, [rows[v] for v in names])
       ax.set_title(f"{split}: {HEADERS.get(metric, metric)}", fontsize="small")
+      ax.set_ylabel(Y_LABELS.get(metric, AP_Y_LABEL), fontsize="small")
       ax.set_xticks(x, names, rotation=60, ha="right", fontsize="x-small")
+      ax.set_xlim(-0.6, len(names) - 0.4)
       ax.grid(axis="y", alpha=0.3)
-  fig.tight_layout()
-  fig.savefig(path, dpi=90)
-  return path
+  handles = {}
+  for ax in axes.flat:
+    for handle, label in zip(*ax.get_legend_handles_labels()):
+      handles.setdefault(label, handle)
+  shown = [label for label in LEGEND_ORDER if label in handles]  # the marks this figure has
+  fig.legend([handles[label] for label in shown], shown, loc="upper center", ncol=len(shown),
+             fontsize="small", frameon=False)  # fmt: skip
+  fig.tight_layout(rect=(0, 0, 1, 1 - 0.5 / fig.get_figheight()))
+  return fig
+
+
+def _mark_missing(ax, variants: list[dict]) -> None:
+  """At the foot of each variant's column (axes coordinates, whatever the y range): a red cross
+  per failed seed, a grey circle per seed not evaluated yet, side by side."""
+  foot = ax.get_xaxis_transform()  # x in data units, y in axes units
+  for i, r in enumerate(variants):
+    missing = [s for s in r["seeds"] if s not in r["evaluated_seeds"]]
+    for k, seed in enumerate(missing):
+      dx = (k - (len(missing) - 1) / 2) * 0.18
+      bad = seed in r.get("failed_seeds", [])
+      ax.plot([i + dx], [0.04], "x" if bad else "o", transform=foot, clip_on=False,
+              color="tab:red" if bad else "0.5", markersize=7 if bad else 5,
+              markerfacecolor="none" if not bad else None, markeredgewidth=2 if bad else 1,
+              label=FAILED_LABEL if bad else PENDING_LABEL)  # fmt: skip
 
 
 def write_tables(out: str, plan: dict, splits: Sequence[execute.EvalSplit]) -> dict:
