@@ -276,6 +276,26 @@ def _write_results(folder):
       pickle.dump(result, f)
 
 
+def test_evaluate_warns_when_the_workdir_takes_no_events(tmp_path, monkeypatch, capsys):
+  """A read-only workdir evaluated with --out elsewhere keeps its report: one warning line."""
+  import errno
+
+  from sphere_jax.cli import evaluate
+  from sphere_jax.eval import report
+
+  def read_only(metrics, logdir, *args, **kwargs):
+    raise OSError(errno.EROFS, os.strerror(errno.EROFS), logdir)
+
+  monkeypatch.setattr(report, "write_tensorboard", read_only)
+  evaluate._write_tensorboard("/ro/run", str(tmp_path / "eval"), 8, None, None, None)
+  assert capsys.readouterr().out == (
+    "warning: TensorBoard events not written into /ro/run: "
+    "[Errno 30] Read-only file system: '/ro/run'\n"
+  )
+  evaluate._write_tensorboard("/ro/run", str(tmp_path / "eval"), 8, None, None, 2)
+  assert "not written (--max_images" in capsys.readouterr().out
+
+
 def test_evaluate_results_folder_writes_metrics_json(tmp_path):
   results = tmp_path / "results"
   _write_results(str(results))

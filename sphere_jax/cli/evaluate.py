@@ -128,7 +128,11 @@ def _write_tensorboard(workdir, out_dir, step, metrics, errors, max_images) -> N
     return
   prefix = tensorboard_events.eval_prefix(workdir, out_dir)
   title = os.path.basename(os.path.normpath(os.path.abspath(workdir))) + f" step {step}"
-  report.write_tensorboard(metrics, workdir, step, prefix, nocs_error=errors, title=title)
+  try:
+    report.write_tensorboard(metrics, workdir, step, prefix, nocs_error=errors, title=title)
+  except OSError as e:  # a read-only workdir evaluated with --out elsewhere: the report stands
+    print(f"warning: TensorBoard events not written into {workdir}: {e}")
+    return
   print(f"TensorBoard: {prefix}/... at step {step} in {workdir}")
 
 
