@@ -13,6 +13,7 @@ import numpy as np
 import train_worker
 from absl import flags
 
+from sphere_jax.cli import TOOLS
 from sphere_jax.config import NOCS_CATEGORIES
 
 HEADLINE = ("IoU25", "IoU50", "IoU75", "5deg2cm", "5deg5cm", "10deg2cm", "10deg5cm")
@@ -30,19 +31,32 @@ COMMANDS = [
   ["train.py"],
   ["evaluate.py"],
   ["predict.py"],
-  ["-m", "sphere_jax.cli.synthetic"],
-  ["-m", "sphere_jax.cli.prepare"],
-  ["-m", "sphere_jax.cli.build_records"],
-  ["-m", "sphere_jax.cli.summary"],
-  ["-m", "sphere_jax.cli.study"],
-  ["-m", "sphere_jax.cli.export"],
-  ["-m", "sphere_jax.cli.config"],
-  ["-m", "sphere_jax.cli.dinov2_check"],
+  *(["-m", f"sphere_jax.cli.{tool}"] for tool in TOOLS),
   ["-m", "sphere_jax.config"],
   ["benchmarks/bench.py"],
+  ["benchmarks/bench_inference.py"],
   ["benchmarks/bench_pipeline.py"],
   ["benchmarks/bench_synthetic.py"],
+  ["benchmarks/profile_step.py"],
 ]
+# Runs `python COMMAND --help` in this process (a script by path, a module by name), then says
+# on stderr whether JAX was imported: --help must answer before JAX's 3-10 s import.
+HELP_PROBE = """
+import runpy, sys
+args = sys.argv[1:]
+target = args[1] if args[0] == "-m" else args[0]
+sys.argv = [target, "--help"]
+status = 0
+try:
+  if args[0] == "-m":
+    runpy.run_module(target, run_name="__main__", alter_sys=True)
+  else:
+    runpy.run_path(target, run_name="__main__")
+except SystemExit as e:
+  status = e.code or 0
+print("jax imported:", "jax" in sys.modules, file=sys.stderr)
+sys.exit(status)
+"""
 _FLAG_LINE = re.compile(r"^  (--\S+)(.*)$")
 
 
@@ -73,7 +87,7 @@ def test_help_faults_catches_what_it_should():
   assert "no one-line description + usage line at the top" in _help_faults("long docstring\n")
 
 
-def test_every_command_has_a_short_help_with_every_flag_explained():
+def test_every_command_has_a_short_help_with_every_flag_explained_and_no_jax_import():
   env = dict(os.environ, JAX_PLATFORMS="cpu")
   faults = {}
   for command in COMMANDS:
@@ -82,10 +96,12 @@ def test_every_command_has_a_short_help_with_every_flag_explained():
     ):
       faults[command[0]] = ["missing"]
       continue
-    done = subprocess.run([sys.executable, *command, "--help"], cwd=train_worker.REPO_ROOT,
+    done = subprocess.run([sys.executable, "-c", HELP_PROBE, *command], cwd=train_worker.REPO_ROOT,
                           env=env, capture_output=True, text=True, timeout=120)  # fmt: skip
     problems = [] if done.returncode == 0 else [f"exit status {done.returncode}: {done.stderr}"]
     problems += _help_faults(done.stdout)
+    if done.stderr.splitlines()[-1:] != ["jax imported: False"]:
+      problems.append(f"--help imported JAX (or said nothing of it): {done.stderr[-300:]}")
     if problems:
       faults[" ".join(command)] = problems
   assert faults == {}
@@ -150,6 +166,18 @@ def test_synthetic_cli_defaults_make_the_default_configs_dataset():
   defaults = inspect.signature(dataset.generate).parameters
   assert fv.train_models == defaults["train_models"].default
   assert fv.val_models == defaults["val_models"].default
+
+
+def test_synthetic_cli_writes_plain_lines_into_redirected_output(tmp_path):
+  """stdout and stderr to pipes (a log file, a Slurm job): one line per report, no carriage
+  returns (the progress module draws its bar only on a terminal)."""
+  done = _python("-m", "sphere_jax.cli.synthetic", "--out", str(tmp_path / "d"), "--train", "2",
+                 "--test", "1", "--workers", "1", "--train_models", "1", "--val_models", "1",
+                 cwd=train_worker.REPO_ROOT, timeout=120)  # fmt: skip
+  assert done.returncode == 0, done.stderr
+  assert "\r" not in done.stdout and "\r" not in done.stderr
+  assert re.search(r"^synthetic 3/3: images/s [0-9.]+$", done.stdout, re.M), done.stdout
+  assert done.stderr == ""
 
 
 def test_train_refuses_a_workdir_with_checkpoints(tmp_path):
@@ -246,6 +274,26 @@ def _write_results(folder):
     }
     with open(os.path.join(folder, f"results_val_00000_{i:04d}.pkl"), "wb") as f:
       pickle.dump(result, f)
+
+
+def test_evaluate_warns_when_the_workdir_takes_no_events(tmp_path, monkeypatch, capsys):
+  """A read-only workdir evaluated with --out elsewhere keeps its report: one warning line."""
+  import errno
+
+  from sphere_jax.cli import evaluate
+  from sphere_jax.eval import report
+
+  def read_only(metrics, logdir, *args, **kwargs):
+    raise OSError(errno.EROFS, os.strerror(errno.EROFS), logdir)
+
+  monkeypatch.setattr(report, "write_tensorboard", read_only)
+  evaluate._write_tensorboard("/ro/run", str(tmp_path / "eval"), 8, None, None, None)
+  assert capsys.readouterr().out == (
+    "warning: TensorBoard events not written into /ro/run: "
+    "[Errno 30] Read-only file system: '/ro/run'\n"
+  )
+  evaluate._write_tensorboard("/ro/run", str(tmp_path / "eval"), 8, None, None, 2)
+  assert "not written (--max_images" in capsys.readouterr().out
 
 
 def test_evaluate_results_folder_writes_metrics_json(tmp_path):
