@@ -214,10 +214,10 @@ def test_config_of_an_older_workdir_gains_new_fields_with_their_defaults(tmp_pat
 
 def test_a_workdir_config_with_a_bad_value_is_refused_naming_the_file(tmp_path):
   saved = config_lib.default_config().to_dict()
-  saved["model"]["grid"] = "hexagons"
+  saved["model"]["nside"] = 0
   with open(tmp_path / "config.json", "w") as f:
     json.dump(saved, f)
-  with pytest.raises(config_lib.ConfigError, match=r"config\.json.*model\.grid='hexagons'"):
+  with pytest.raises(config_lib.ConfigError, match=r"config\.json.*model\.nside=0"):
     config_lib.read_config(str(tmp_path))
 
 

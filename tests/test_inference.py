@@ -218,10 +218,8 @@ def test_predict_names_the_bad_argument(base):
 def test_evaluate_workdir_writes_results_report_and_overlays(base, tmp_path):
   """`evaluate.py --workdir`: one result pickle per test image, scored, reported, drawn."""
   import pickle
-  import sys
 
-  sys.path.insert(0, train_worker.REPO_ROOT)
-  import evaluate
+  from sphere_jax.cli import evaluate
 
   workdir = train_worker.trained_workdir(base)
   out = str(tmp_path / "eval")

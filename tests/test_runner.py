@@ -27,6 +27,7 @@ class StubPredictor:
   def __init__(self, config):
     self.config, self.seed, self.batch_size = config, 0, 4
     self.num_points, self.crop_size = config.data.num_points, config.model.crop_size
+    self.anchors = np.asarray(build.grid(config.model).anchors)
     self.calls = []
 
   def predict_samples(self, samples):

@@ -56,7 +56,9 @@ def test_with_the_cache_off_nothing_is_stored(tmp_path, monkeypatch):
   monkeypatch.setenv("SPHERE_JAX_CACHE", "off")
   calls = []
   monkeypatch.setattr(
-    inference.Predictor, "from_checkpoint", lambda workdir, step=None: calls.append(step) or "live"
+    inference.Predictor,
+    "from_checkpoint",
+    lambda workdir, step=None, config=None: calls.append(step) or "live",
   )
   assert served_model.load(str(tmp_path), step=3) == "live" and calls == [3]
   assert os.listdir(tmp_path) == []

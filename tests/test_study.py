@@ -242,7 +242,10 @@ def test_study_png_labels_its_axes_and_marks_failed_and_missing_runs(tmp_path):
 
 FAKE_PYTHON = """#!{python}
 import json, os, sys
-script, args = os.path.basename(sys.argv[1]), sys.argv[2:]
+# The study runs the tools as `python -m sphere_jax.cli.train | evaluate`.
+assert sys.argv[1] == "-m", sys.argv
+script = {{"sphere_jax.cli.train": "train.py", "sphere_jax.cli.evaluate": "evaluate.py"}}[sys.argv[2]]
+args = sys.argv[3:]
 with open(os.environ["FAKE_LOG"], "a") as f:
   f.write(json.dumps([script, *args]) + "\\n")
 workdir = args[args.index("--workdir") + 1]
@@ -312,7 +315,7 @@ def test_run_one_trains_resumes_and_skips_by_what_is_on_disk(tmp_path, monkeypat
   assert status == "failed" and calls == ["evaluate.py"]
   assert execute.wall_seconds(workdir)[1] == 1  # the attempt marked as killed above
 
-  # A second test set: the run's own flags again, plus the split's, into eval_<name>/.
+  # A second test set: the run's config.json with the split's overrides, into eval_<name>/.
   monkeypatch.setenv("FAKE_EVAL_RC", "0")
   hard = execute.EvalSplit("hard", "eval_hard", (plan.Override("data.root", "data/hard"),))
   result = execute.run_one(
@@ -321,9 +324,9 @@ def test_run_one_trains_resumes_and_skips_by_what_is_on_disk(tmp_path, monkeypat
   assert result.status == "ran"
   calls = [json.loads(line) for line in log.read_text().splitlines()][-2:]
   assert calls[0][:3] == ["evaluate.py", "--workdir", workdir] and "--config" not in calls[0]
-  assert calls[1][calls[1].index("--config") :] == [
-    "--config", "base.py", "--config.train.num_steps=3", "--config.loss.name=l2",
-    "--config.seed=3", "--config.data.root=data/hard", "--out", os.path.join(workdir, "eval_hard"),
+  assert calls[1] == [
+    "evaluate.py", "--workdir", workdir, "--overlays", "0", "--config.data.root=data/hard",
+    "--out", os.path.join(workdir, "eval_hard"),
   ]  # fmt: skip
   assert execute.evaluated(workdir, hard)
 

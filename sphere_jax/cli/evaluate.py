@@ -60,12 +60,17 @@ def score_results(results_dir: str, dataset: str, out_dir: str, name: str = "our
 
 
 def evaluate_workdir(workdir: str, config, out_dir: str, step, max_images, overlays):
-  """Predicts the test set of `config` (the workdir's, with any overrides) and reports it."""
+  """Predicts the test set of `config` (the workdir's, with any overrides; None: its
+  config.json as it is) and reports it."""
   from sphere_jax.data import datasets
   from sphere_jax.eval import report, results_io, runner, visualize
   from sphere_jax.inference import Predictor
   from sphere_jax.io import safe_pickle
 
+  if config is None:
+    from sphere_jax import config as config_lib
+
+    config = config_lib.read_config(workdir)
   predictor = Predictor.from_checkpoint(workdir, step=step, config=config)
   config = predictor.config
   source = datasets.test_source(config)

@@ -50,7 +50,8 @@ def load(workdir: str, step: int | None = None, overrides=()):
   exported into the cache for the next run (the live one answers this run). `overrides`:
   'a.b=V' texts laid over its config.json (part of the cache key)."""
   overrides = tuple(overrides)
-  config = config_lib.read_config(workdir, overrides=overrides)  # extensions imported, checked
+  # The workdir's own config.json is read by from_checkpoint; overrides are laid over it here.
+  config = config_lib.read_config(workdir, overrides=overrides) if overrides else None
   cache_dir = compile_cache.resolve_dir()
   path = None if cache_dir is None else exported_path(workdir, step, cache_dir, overrides)
   if path is not None and os.path.isfile(path):

@@ -162,7 +162,7 @@ def build_runs(config, vary: list[str], seeds: list[int], one_at_a_time: bool) -
 
 def apply_overrides(config, overrides) -> ml_collections.ConfigDict:
   """A copy of `config` with the overrides applied (the parent's view of a run's config)."""
-  return overrides_lib.apply(config, [(o.key, o.value) for o in overrides])
+  return overrides_lib.apply(config, [(key, value) for key, value in overrides])
 
 
 def make_plan(base: str, sets: list[str], vary: list[str], seeds: list[int], one_at_a_time: bool):
