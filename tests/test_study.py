@@ -244,7 +244,8 @@ FAKE_PYTHON = """#!{python}
 import json, os, sys
 # The study runs the tools as `python -m sphere_jax.cli.train | evaluate`.
 assert sys.argv[1] == "-m", sys.argv
-script = {{"sphere_jax.cli.train": "train.py", "sphere_jax.cli.evaluate": "evaluate.py"}}[sys.argv[2]]
+tools = {{"sphere_jax.cli.train": "train.py", "sphere_jax.cli.evaluate": "evaluate.py"}}
+script = tools[sys.argv[2]]
 args = sys.argv[3:]
 with open(os.environ["FAKE_LOG"], "a") as f:
   f.write(json.dumps([script, *args]) + "\\n")
