@@ -130,6 +130,40 @@ def test_a_bad_flag_value_is_one_line_naming_the_flag(tmp_path):
   ]
 
 
+def test_a_bad_config_arg_or_a_config_file_for_a_workdir_is_one_line(tmp_path):
+  # get_config(arg) refusing its arg: config_flags wraps that in a traceback of its own.
+  for spec, message in (
+    ("synthetic:size=tinyy", "size='tinyy': expected one of tiny|quick"),
+    ("configs/synthetic.py:lossx=l2", "unknown name 'lossx'"),
+  ):
+    done = _python("train.py", "--config", spec, cwd=train_worker.REPO_ROOT, timeout=120)
+    lines = done.stderr.strip().splitlines()
+    assert done.returncode == 2 and len(lines) == 1 and message in lines[0], done.stderr
+    assert lines[0].startswith("error: --config: config arg ") and "Traceback" not in lines[0]
+  # A tool that reads a workdir takes overrides of its config.json, never a second config.
+  done = _python("evaluate.py", "--workdir", str(tmp_path), "--config", "configs/synthetic.py",
+                 cwd=train_worker.REPO_ROOT, timeout=120)  # fmt: skip
+  assert done.returncode == 2 and done.stderr.strip().splitlines() == [
+    "error: --config: this command reads the workdir's config.json (the run's whole config); "
+    "override one of its fields with --config.a.b=V (see --help)"
+  ]
+
+
+def test_the_helps_say_what_the_tools_write():
+  env = dict(os.environ, JAX_PLATFORMS="cpu")
+  texts = {
+    tool: subprocess.run([sys.executable, f"{tool}.py", "--help"], cwd=train_worker.REPO_ROOT,
+                         env=env, capture_output=True, text=True, timeout=120).stdout
+    for tool in ("train", "predict", "evaluate")
+  }  # fmt: skip
+  assert "--config=synthetic" in texts["train"]  # the default config, by name
+  for written in ("config.json", "checkpoints/", "metrics.jsonl", "TensorBoard"):
+    assert written in texts["train"].splitlines()[0]
+  for written in ("_poses.json", "results_<stem>.pkl", "_overlay.png"):
+    assert written in texts["predict"]
+  assert "--config.a.b=V" in texts["evaluate"] and "metrics.json" in texts["evaluate"]
+
+
 def test_config_overrides_reach_a_module_tool_from_the_shell():
   from sphere_jax.config import load_config_file
   from sphere_jax.models import summary

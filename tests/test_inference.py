@@ -331,3 +331,18 @@ def test_inference_needs_nothing_of_the_training_code():
   )
   assert done.returncode == 0, done.stderr
   assert done.stdout.strip().splitlines()[-1] == "[] []"
+
+
+def test_evaluate_takes_the_workdir_alone_and_overrides_its_fields(base, tmp_path, capsys):
+  """`evaluate.py --workdir W --config.a.b=V`: the workdir's config.json with V laid over it."""
+  from sphere_jax.cli import evaluate
+
+  workdir = train_worker.trained_workdir(base)
+  out = str(tmp_path / "eval")
+  argv = ["--workdir", workdir, "--max_images=1", "--overlays=0", "--out", out]
+  assert evaluate.main([*argv, "--config.eval.batch_size=1"]) == 0
+  assert len(os.listdir(os.path.join(out, "results"))) == 1
+  with pytest.raises(ValueError, match=r"--config\.eval\.batch_sise=1: no config field"):
+    evaluate.main([*argv, "--config.eval.batch_sise=1"])
+  with pytest.raises(ValueError, match=r"eval\.batch_size=0: expected a positive integer"):
+    evaluate.main([*argv, "--config.eval.batch_size=0"])
