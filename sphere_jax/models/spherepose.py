@@ -14,6 +14,7 @@ vmapped.
 """
 
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -51,6 +52,13 @@ def grid_key(cfg: ml_collections.ConfigDict) -> tuple:
 
 def model_grid(cfg: ml_collections.ConfigDict) -> grids.SphericalGrid:
   return grid_for(*grid_key(cfg))
+
+
+def _backbone_name(module: nnx.Module) -> str:
+  """'colorpointnet2' / 'pointnet2' for PointNet++ (by its use_xyz), else the class name."""
+  if isinstance(module, PointNet2MSG):
+    return "pointnet2" if module.sa[0].use_xyz else "colorpointnet2"
+  return type(module).__name__.lower()
 
 
 class SpherePose(nnx.Module):
@@ -172,6 +180,36 @@ class SpherePose(nnx.Module):
     """(M, 3) unit anchor directions A."""
     return jnp.asarray(self.grid.anchors)
 
+  def point_feature_groups(self, points, rgb, pixel_index, image) -> dict[str, jax.Array]:
+    """The per-point features before fusion, by name, in the order the fusion layer reads them.
+
+    Names: 'rgb' (B, N, 3), 'image' (B, N, D), 'radius' (B, N, 1), 'colorpointnet2' or
+    'pointnet2' (B, N, D), 'hp_ppf' (B, N, 4 x rings): those the config switches on. Every one
+    but 'pointnet2' (relative xyz in its features) is a function of rotation-invariant inputs
+    (colours, the image, distances), which `tests/test_equivariance_properties.py` checks.
+    Arguments as `point_features`.
+    """
+    groups = {}
+    if self.use_rgb:
+      groups["rgb"] = rgb
+    if self.image_backbone is not None:
+      tokens = self.image_backbone(image)  # (B, h, w, D)
+      sample = functools.partial(image_features.point_image_features, crop_size=self.crop_size)
+      groups["image"] = jax.vmap(sample)(tokens, pixel_index).astype(points.dtype)
+    if self.use_radius:
+      groups["radius"] = jnp.linalg.norm(points, axis=-1, keepdims=True)
+    if self.point_backbone is not None:
+      groups[_backbone_name(self.point_backbone)] = self.point_backbone(points, rgb)
+    if self.ppf is not None:
+      num, neighbors, rings = self.ppf
+      hp_ppf = functools.partial(
+        ppf.hp_ppf, num_points=num, normal_neighbors=neighbors, rings=rings
+      )
+      # At least float32 (eigh has no bfloat16 kernel), float64 kept (the invariance tests).
+      ppf_dtype = jnp.promote_types(points.dtype, jnp.float32)
+      groups["hp_ppf"] = jax.vmap(hp_ppf)(points.astype(ppf_dtype)).astype(points.dtype)
+    return groups
+
   def point_features(self, points, rgb, pixel_index, image) -> jax.Array:
     """The fused per-point features (B, N, C) before projection.
 
@@ -181,24 +219,8 @@ class SpherePose(nnx.Module):
       pixel_index: (B, N) int32 flat pixel index in the S x S crop.
       image: (B, S, S, 3) uint8 crop.
     """
-    feats = []
-    if self.use_rgb:
-      feats.append(rgb)
-    if self.image_backbone is not None:
-      tokens = self.image_backbone(image)  # (B, h, w, D)
-      sample = functools.partial(image_features.point_image_features, crop_size=self.crop_size)
-      feats.append(jax.vmap(sample)(tokens, pixel_index).astype(points.dtype))
-    if self.use_radius:
-      feats.append(jnp.linalg.norm(points, axis=-1, keepdims=True))
-    if self.point_backbone is not None:
-      feats.append(self.point_backbone(points, rgb))
-    if self.ppf is not None:
-      num, neighbors, rings = self.ppf
-      hp_ppf = functools.partial(
-        ppf.hp_ppf, num_points=num, normal_neighbors=neighbors, rings=rings
-      )
-      feats.append(jax.vmap(hp_ppf)(points.astype(jnp.float32)).astype(points.dtype))
-    return jax.nn.gelu(self.fuse(jnp.concatenate(feats, axis=-1)))
+    groups = self.point_feature_groups(points, rgb, pixel_index, image)
+    return jax.nn.gelu(self.fuse(jnp.concatenate(list(groups.values()), axis=-1)))
 
   @property
   def uses_category(self) -> bool:
@@ -211,6 +233,10 @@ class SpherePose(nnx.Module):
     per-class head and the class embedding (`uses_category`); an id outside
     [0, num_classes) then gives NaN, not another class's NOCS.
     """
+    return self.stages(points, rgb, pixel_index, image, category).nocs
+
+  def stages(self, points, rgb, pixel_index, image, category=None) -> "RotationStages":
+    """`__call__` with its intermediate arrays (the equivariance measurements read them)."""
     if self.uses_category and category is None:
       raise ValueError(
         "SpherePose: the per_class NOCS head and the class embedding need the instances' "
@@ -221,24 +247,35 @@ class SpherePose(nnx.Module):
     project = functools.partial(
       projection.project_to_cells, num_cells=self.num_cells, max_radius=self.max_radius
     )
-    cells, _ = jax.vmap(project)(points, feats, cell_ids)
+    cells, occupied = jax.vmap(project)(points, feats, cell_ids)
+    x = cells
     if self.uses_category:
       valid = (category >= 0) & (category < self.num_classes)
       category = jnp.clip(category, 0, self.num_classes - 1)  # in range; NaN marks it below
     if self.class_embed is not None:
-      cells = cells + self.class_embed(category)[:, None, :]
-    x = self.encoder(cells)
+      x = x + self.class_embed(category)[:, None, :]
+    x = self.encoder(x)
     nocs = self.head_out(jax.nn.gelu(self.head_hidden(x)))  # (B, M, 3 K)
     if self.num_head_classes > 1:
       index = category[:, None, None, None]
       nocs = nocs.reshape(*nocs.shape[:2], self.num_head_classes, 3)
       nocs = jnp.take_along_axis(nocs, index, axis=2)[:, :, 0]
     nocs = safe_normalize(nocs.astype(jnp.float32))
-    if not self.uses_category:
-      return nocs
-    # NaN after the normalisation (which would turn it into 0); where() keeps the gradient of
-    # valid rows clean.
-    return jnp.where(valid[:, None, None], nocs, jnp.nan)
+    if self.uses_category:
+      # NaN after the normalisation (which would turn it into 0); where() keeps the gradient
+      # of valid rows clean.
+      nocs = jnp.where(valid[:, None, None], nocs, jnp.nan)
+    return RotationStages(feats, cells, occupied, x, nocs)
+
+
+class RotationStages(NamedTuple):
+  """The rotation network's arrays on the way from points to NOCS (`SpherePose.stages`)."""
+
+  point_features: jax.Array  # (B, N, C) fused per-point features
+  cells: jax.Array  # (B, M, C) projected cell features, 0 in empty cells (no class embedding)
+  occupied: jax.Array  # (B, M) bool
+  encoded: jax.Array  # (B, M, C) the encoder's output
+  nocs: jax.Array  # (B, M, 3) unit NOCS vectors (NaN rows for an out-of-range class id)
 
 
 class PoseModel(nnx.Module):
