@@ -181,7 +181,7 @@ def _report(title: str, err: InvarianceError, limit: float, how: str, points) ->
     f"{title}: max |difference| = {err.max_error:.3e} > tolerance {limit:.3e} ({how})",
     f"  worst rotation: #{err.worst_rotation} of {len(err.rotations)}, {so3.describe(g)}",
     f"    {np.array2string(g, precision=6, suppress_small=True)}".replace("\n", "\n    "),
-    f"  worst entry: {where}: expected {err.expected:.6g}, got {err.got:.6g}",
+    f"  worst entry: {where}: expected {err.expected:.9g}, got {err.got:.9g}",
   ]
   p = np.asarray(points)
   leaf_index = err.worst_index
