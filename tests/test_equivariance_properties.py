@@ -176,8 +176,9 @@ def test_projection_commutes_exactly_with_the_grids_symmetries(name):
     if not len(points):
       return
     fn = lambda p: _projector(name)(jnp.asarray(p), jnp.asarray(feats))
-    so3t.assert_permutation_equivariant(fn, grid, points=points, rtol=0, atol=0,
-                                        require_nonzero=False)  # fmt: skip
+    so3t.assert_permutation_equivariant(
+      fn, grid, points=points, rtol=0, atol=0, require_nonzero=False
+    )
 
   with jax.enable_x64(True):
     check()
@@ -248,8 +249,13 @@ def test_ransac_umeyama_is_rotation_equivariant_float64():
   nocs /= np.linalg.norm(nocs, axis=1, keepdims=True)
   anchors = nocs @ so3t.haar_rotations(1, 9)[0].T + 0.05 * rng.standard_normal((48, 3))
   anchors[:10] = rng.standard_normal((10, 3))  # outliers
-  solve = jax.jit(lambda a: procrustes.ransac_umeyama(jax.random.PRNGKey(3), jnp.asarray(nocs),
-                  a, num_hypotheses=32, sample_size=5).rotation)  # fmt: skip
+  solve = jax.jit(
+    lambda a: (
+      procrustes.ransac_umeyama(
+        jax.random.PRNGKey(3), jnp.asarray(nocs), a, num_hypotheses=32, sample_size=5
+      ).rotation
+    )
+  )
 
   with jax.enable_x64(True):
 

@@ -24,8 +24,13 @@ def test_plugin_profile_and_fixtures(so3_strategies, so3_rotations, so3_grid_sym
 def _pytest(folder, *args):
   env = dict(os.environ, PYTHONPATH=REPO, JAX_PLATFORMS="cpu")
   command = [sys.executable, "-m", "pytest", "-p", "sphere_jax.testing", "-p", "no:cacheprovider"]
-  return subprocess.run([*command, "-q", "--rootdir", str(folder), *args, str(folder)],
-                        capture_output=True, text=True, env=env, cwd=str(folder))  # fmt: skip
+  return subprocess.run(
+    [*command, "-q", "--rootdir", str(folder), *args, str(folder)],
+    capture_output=True,
+    text=True,
+    env=env,
+    cwd=str(folder),
+  )
 
 
 def test_docs_testing_md_quotes_the_example_verbatim():

@@ -19,8 +19,9 @@ def test_haar_rotations_have_the_haar_moments():
   """Under the Haar measure E[tr R] = 0 and E[(tr R)^2] = 1 (the trace of the defining
   representation: <chi, 1> = 0, <chi, chi> = 1); a fixed seed is repeatable."""
   r = so3.haar_rotations(40_000, seed=1)
-  np.testing.assert_allclose(r @ np.swapaxes(r, 1, 2), np.broadcast_to(np.eye(3), r.shape),
-                             atol=1e-12)  # fmt: skip
+  np.testing.assert_allclose(
+    r @ np.swapaxes(r, 1, 2), np.broadcast_to(np.eye(3), r.shape), atol=1e-12
+  )
   assert np.all(np.linalg.det(r) > 0)
   trace = np.trace(r, axis1=1, axis2=2)
   assert abs(trace.mean()) < 0.02 and abs((trace**2).mean() - 1) < 0.03
@@ -32,15 +33,17 @@ def test_rotation_angle_is_accurate_down_to_tiny_angles(radians):
   axis = np.array([0.3, -0.5, 0.8])
   a = so3.haar_rotations(1, seed=2)[0]
   b = a @ Rotation.from_rotvec(axis / np.linalg.norm(axis) * radians).as_matrix()
-  np.testing.assert_allclose(so3.rotation_angle(a, b), np.rad2deg(radians), rtol=1e-6,
-                             atol=1e-12)  # fmt: skip
+  np.testing.assert_allclose(so3.rotation_angle(a, b), np.rad2deg(radians), rtol=1e-6, atol=1e-12)
 
 
 def test_axis_angle_and_axis_direction_angle():
   rz = so3.axis_angle("z", 90)
   np.testing.assert_allclose(rz @ [1.0, 0, 0], [0, 1.0, 0], atol=1e-15)
-  np.testing.assert_allclose(so3.axis_angle([0, 0, 2], 30), Rotation.from_euler("z", 30,
-                             degrees=True).as_matrix(), atol=1e-15)  # fmt: skip
+  np.testing.assert_allclose(
+    so3.axis_angle([0, 0, 2], 30),
+    Rotation.from_euler("z", 30, degrees=True).as_matrix(),
+    atol=1e-15,
+  )
   # A rotation about y moves no y axis: the symmetric error is 0, the full one is not.
   ry = so3.axis_angle("y", 70)
   assert so3.axis_direction_angle(ry, np.eye(3)) < 1e-12

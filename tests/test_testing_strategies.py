@@ -83,8 +83,9 @@ def test_without_hypothesis_the_package_imports_and_strategies_name_the_install(
     "try:\n  t.strategies\nexcept ImportError as e:\n  print('ImportError:', e)\n"
   )
   env = dict(os.environ, PYTHONPATH=REPO, JAX_PLATFORMS="cpu")
-  out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
-                       cwd=REPO, check=True)  # fmt: skip
+  out = subprocess.run(
+    [sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=REPO, check=True
+  )
   assert "ImportError: sphere_jax.testing.strategies needs hypothesis: pip install hypothesis" in (
     out.stdout
   )

@@ -45,8 +45,10 @@ def test_healpix_45_degrees_about_z_is_not_a_symmetry():
   moved = centres @ so3.axis_angle("z", 45).T
   off = np.max(moved @ centres.T, axis=1) < 1 - 1e-6
   assert off.sum() == 2 * (4 + 12)
-  assert not any(abs(so3.rotation_angle(g.rotation) - 45) < 1 for g in
-                 symmetries.grid_symmetries(grids.healpix_grid(4)))  # fmt: skip
+  assert not any(
+    abs(so3.rotation_angle(g.rotation) - 45) < 1
+    for g in symmetries.grid_symmetries(grids.healpix_grid(4))
+  )
 
 
 def test_healpix_search_is_complete_against_brute_force_over_healpys_centres():
@@ -54,8 +56,9 @@ def test_healpix_search_is_complete_against_brute_force_over_healpys_centres():
   ordered pair of centres as the image of two fixed ones: 8, the same as grid_symmetries."""
   centres = np.stack(healpy.pix2vec(2, np.arange(48)), axis=1)
   a, b = centres[0], centres[1]
-  frame = lambda u, v: np.stack([u, w := (v - (u @ v) * u) / np.linalg.norm(v - (u @ v) * u),
-                                 np.cross(u, w)], axis=1)  # fmt: skip
+  frame = lambda u, v: np.stack(
+    [u, w := (v - (u @ v) * u) / np.linalg.norm(v - (u @ v) * u), np.cross(u, w)], axis=1
+  )
   found = set()
   for i in range(48):
     for j in range(48):
@@ -79,8 +82,7 @@ def test_equirectangular_symmetries_are_the_dihedral_index_maps(n_lat, n_lon):
   maps |= {tuple((n_lat - 1 - i) * n_lon + (k - 1 - j) % n_lon) for k in range(n_lon)}
   assert {tuple(g.permutation) for g in found} == maps
   for g in found:  # each rotation is the one its permutation says, to refit accuracy
-    np.testing.assert_allclose(grid.anchors @ g.rotation.T, grid.anchors[g.permutation],
-                               atol=1e-6)  # fmt: skip
+    np.testing.assert_allclose(grid.anchors @ g.rotation.T, grid.anchors[g.permutation], atol=1e-6)
 
 
 @pytest.mark.parametrize("cells", [48, 192])

@@ -29,23 +29,37 @@ class PosePrediction(NamedTuple):
   inlier_ratio: np.ndarray  # (B,) RANSAC inlier fraction
 
 
-def estimate_poses(
-  model, points, rgb, pixel_index, image, category, seed, *, num_hypotheses, sample_size
-) -> PosePrediction:
-  """The pose of each instance from its sampled arrays; `model` in eval mode (jnp, batched)."""
+def rotation_input(model, points, rgb, category) -> tuple[jax.Array, jax.Array, jax.Array]:
+  """(normalised points (B, N, 3), translation (B, 3), size (B, 3)): the t/s net's estimate
+  and the rotation network's input p' = (p - t_hat) / ||s_hat||."""
   centroid = jnp.mean(points, axis=1)
   t_rel, size = model.ts(points - centroid[:, None], rgb, category)
   translation = t_rel + centroid
   # ||s_hat|| is clamped so a degenerate size prediction cannot blow the points up.
   safe_size = jnp.where(jnp.linalg.norm(size, axis=-1, keepdims=True) > 1e-3, size, 1e-3)
-  normalised = normalize_for_rotation(points, translation, safe_size)
-  nocs = model.rotation(normalised, rgb, pixel_index, image, category)
-  anchors = jnp.broadcast_to(model.rotation.anchors, nocs.shape)
+  return normalize_for_rotation(points, translation, safe_size), translation, size
+
+
+def solve_rotations(nocs, anchors, seed, *, num_hypotheses, sample_size):
+  """(rotation (B, 3, 3), inliers (B, M)): RANSAC-Umeyama of A ~ R O, one key per seed."""
+  anchors = jnp.broadcast_to(anchors, nocs.shape)
   solve = functools.partial(
     procrustes.ransac_umeyama, num_hypotheses=num_hypotheses, sample_size=sample_size
   )
   keys = jax.vmap(jax.random.PRNGKey)(seed)  # one key per instance: its own seed
   _, rotation, _, inliers = jax.vmap(solve)(keys, nocs, anchors)  # A ~ R O
+  return rotation, inliers
+
+
+def estimate_poses(
+  model, points, rgb, pixel_index, image, category, seed, *, num_hypotheses, sample_size
+) -> PosePrediction:
+  """The pose of each instance from its sampled arrays; `model` in eval mode (jnp, batched)."""
+  normalised, translation, size = rotation_input(model, points, rgb, category)
+  nocs = model.rotation(normalised, rgb, pixel_index, image, category)
+  rotation, inliers = solve_rotations(
+    nocs, model.rotation.anchors, seed, num_hypotheses=num_hypotheses, sample_size=sample_size
+  )
   return PosePrediction(rotation, translation, size, nocs, jnp.mean(inliers, axis=-1))
 
 
