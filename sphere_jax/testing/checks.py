@@ -24,7 +24,8 @@ import jax
 import numpy as np
 
 from sphere_jax.geometry.grids import SphericalGrid
-from sphere_jax.testing import so3, symmetries
+from sphere_jax.testing import so3
+from sphere_jax.testing import symmetries as symmetry_lib
 
 _RTOL = {"float64": 1e-9, "float32": 1e-4, "float16": 3e-2, "bfloat16": 3e-2}
 
@@ -174,7 +175,7 @@ def _limit(err: InvarianceError, rtol, atol) -> tuple[float, str]:
   )
 
 
-def _report(title: str, err: InvarianceError, limit: float, how: str, points) -> str:
+def _report(title: str, err: InvarianceError, limit: float, how: str, points, what="point") -> str:
   g = err.rotations[err.worst_rotation]
   where = f"output{err.worst_leaf} index {err.worst_index}"
   lines = [
@@ -191,7 +192,8 @@ def _report(title: str, err: InvarianceError, limit: float, how: str, points) ->
     and all(i < n for i, n in zip(leaf_index, p.shape[:-1]))
   ):
     point = p[tuple(leaf_index[: p.ndim - 1])]
-    lines.append(f"  input point {tuple(leaf_index[: p.ndim - 1])}: {np.round(point, 6).tolist()}")
+    row = tuple(leaf_index[: p.ndim - 1])
+    lines.append(f"  input {what} {row}: {np.round(point, 6).tolist()[:8]}")
   per = " ".join(f"{e:.1e}" for e in err.per_rotation)
   lines.append(f"  per rotation: {per}")
   if err.dropped_points:
@@ -232,7 +234,7 @@ def assert_invariant(
 
 
 def _symmetry_list(grid: SphericalGrid, which) -> tuple:
-  group = symmetries.grid_symmetries(grid)
+  group = symmetry_lib.grid_symmetries(grid)
   return group if which is None else tuple(which)
 
 
@@ -253,7 +255,7 @@ def permutation_error(
   *,
   points=None,
   cells=None,
-  symmetries_: Sequence | None = None,
+  symmetries: Sequence | None = None,
   cell_axis: int | None = None,
   margin: float | None = None,
 ) -> InvarianceError:
@@ -265,17 +267,17 @@ def permutation_error(
     which cell takes them is decided by rounding, not by the grid.
   cells (..., M, C): fn maps per-cell inputs to per-cell outputs; compares fn(g . x) with
     g . fn(x), g . x = `permute_cells(x, g)` (a cell-level function such as an encoder).
-  symmetries_: the elements to test (default: all of `grid_symmetries(grid)`).
+  symmetries: the elements to test (default: all of `grid_symmetries(grid)`).
   cell_axis: the cell axis of fn's outputs (default: the one axis of length M).
   """
   if (points is None) == (cells is None):
     raise ValueError("permutation_error: pass exactly one of points= or cells=")
-  elements = _symmetry_list(grid, symmetries_)
+  elements = _symmetry_list(grid, symmetries)
   dropped = 0
   if points is not None:
-    keep = symmetries.interior_mask(grid, points, margin)
+    keep = symmetry_lib.interior_mask(grid, points, margin)
     for g in elements:
-      keep &= symmetries.interior_mask(grid, np.asarray(_rotate(points, g.rotation)), margin)
+      keep &= symmetry_lib.interior_mask(grid, np.asarray(_rotate(points, g.rotation)), margin)
     keep = np.all(keep.reshape(-1, keep.shape[-1]), axis=0)  # a point index, in every example
     dropped = int(np.sum(~keep))
     if not keep.any():
@@ -309,7 +311,7 @@ def assert_permutation_equivariant(
   *,
   points=None,
   cells=None,
-  symmetries_: Sequence | None = None,
+  symmetries: Sequence | None = None,
   cell_axis: int | None = None,
   margin: float | None = None,
   rtol: float | None = None,
@@ -323,7 +325,7 @@ def assert_permutation_equivariant(
     grid,
     points=points,
     cells=cells,
-    symmetries_=symmetries_,
+    symmetries=symmetries,
     cell_axis=cell_axis,
     margin=margin,
   )
@@ -331,7 +333,9 @@ def assert_permutation_equivariant(
   limit, how = _limit(err, rtol, atol)
   if not err.max_error <= limit:
     title = f"fn does not commute with the {grid.name} grid's symmetries (M = {grid.num_cells})"
-    raise AssertionError(_report(title, err, limit, how, points if points is not None else cells))
+    if points is not None:
+      raise AssertionError(_report(title, err, limit, how, points))
+    raise AssertionError(_report(title, err, limit, how, cells, what="cell"))
   return err
 
 
