@@ -53,8 +53,7 @@ __all__ = [
   "permutation_error",
   "permute_cells",
   "rotation_angle",
-  "strategies",
-]
+]  # `strategies` is not in it: `import *` must work without hypothesis
 
 
 def __getattr__(name: str):
