@@ -3,7 +3,7 @@
 Every import of the package is read from the source (ast), those inside functions too, so a
 lazy import cannot climb a floor unseen. A module may import its own package (`data.sample`
 imports `data.types`) and anything on a lower floor; two packages on one floor (data and
-models, train and inference, predict, study and testing) never import each other.
+models, train and inference, predict and study) never import each other.
 """
 
 import ast
@@ -17,20 +17,21 @@ FLOORS = (
   # plumbing: files, the registries' table type, the command lines' conventions and output
   ("io", "registry", "command_line", "logs", "progress", "compile_cache"),
   ("geometry",),
-  ("losses",),
+  ("losses", "testing"),  # testing: SO(3) strategies and checks over geometry, for any floor
   ("config",),
   ("configs", "synthetic"),  # the built-in config files; the procedural dataset
   ("data", "models"),
   ("train", "inference"),
   ("eval",),
-  ("predict", "study", "testing"),
-  ("cli",),  # the tools; nothing imports them
+  ("predict", "study"),
+  ("cli", "invariance"),  # the tools; nothing imports them (invariance: a __main__ alias)
 )
 # Known exceptions, each with its reason: (importer, imported).
 EXCEPTIONS = {
   # `python -m sphere_jax.config FILE` is the config tool's entry point: a __main__ module is
   # run, never imported, so it sits on the tools' floor whatever its folder.
   ("config.__main__", "cli.config"),
+  ("invariance.__main__", "cli.invariance"),  # `python -m sphere_jax.invariance`, the same
 }
 # The plumbing floor's modules form one group: command_line prints through logs.
 _GROUPS = {name: "plumbing" for name in FLOORS[0]}

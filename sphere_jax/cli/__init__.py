@@ -14,6 +14,7 @@ Each tool is `python -m sphere_jax.cli.<tool>` or `sphere-jax <tool>` (the conso
   prepare        derive the label files the official NOCS downloads lack
   build_records  write a config's training set as record shards
   dinov2_check   check a DINOv2 weight file through the project's reader
+  invariance     the whole model's SO(3) equivariance, measured (`python -m sphere_jax.invariance`)
 
 Every tool follows `sphere_jax.command_line`: `--config NAME|FILE[:ARG]` with `--config.a.b=V`
 overrides (or, for the tools that read a workdir, `--config.a.b=V` over its config.json), a
@@ -33,4 +34,5 @@ TOOLS = (
   "prepare",
   "build_records",
   "dinov2_check",
+  "invariance",
 )
