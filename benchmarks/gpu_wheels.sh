@@ -22,7 +22,7 @@ cd "$(dirname "$0")/.."
 out=${WHEEL_DIR:-gpu_wheels}
 PYTHON=${PYTHON:-python}  # any Python with pip >= 23; it only resolves and downloads
 IMAGE=${IMAGE:-jax==0.11.2 jaxlib==0.11.2 flax optax orbax-checkpoint chex}
-NEED=${NEED:-grain ml-collections tqdm safetensors flatbuffers}
+NEED=${NEED:-grain ml-collections tqdm safetensors flatbuffers dm-pix}
 arch=${ARCH:-x86_64}
 target=(--python-version 3.12 --implementation cp --only-binary=:all: --platform "manylinux2014_$arch")
 for glibc in $(seq 17 35); do target+=(--platform "manylinux_2_${glibc}_$arch"); done

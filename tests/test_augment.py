@@ -190,6 +190,8 @@ def test_sample_color_jitter_ranges():
 
 def test_augment_train_with_the_default_config():
   cfg = default_config().augment
+  assert cfg.image_ops == "device"
+  cfg.image_ops = "host"  # the image steps here (the default leaves them to the train step)
   s = make_sample(7, symmetric=True)
   out = augment.augment_train(s, np.random.default_rng(0), cfg)
   for a, b in zip(out, s):
@@ -228,15 +230,30 @@ def test_augment_train_with_the_default_config():
   np.testing.assert_array_equal(canon.image, s.image)
   # None is the defaults: the same draw as passing the default section.
   dflt = augment.augment_train(s, np.random.default_rng(3), None)
-  for a, b in zip(dflt, augment.augment_train(s, np.random.default_rng(3), cfg)):
+  for a, b in zip(
+    dflt, augment.augment_train(s, np.random.default_rng(3), default_config().augment)
+  ):
     np.testing.assert_array_equal(a, b)
+  # image_ops='device': the same draws but for the image steps, which come last here.
+  device = augment.augment_train(s, np.random.default_rng(0), default_config().augment)
+  np.testing.assert_array_equal(device.image, s.image)
+  np.testing.assert_array_equal(device.rgb, s.rgb)
+  np.testing.assert_array_equal(device.points, out.points)
+  np.testing.assert_array_equal(device.rotation, out.rotation)
+  cfg.image_ops = "gpu"
+  with pytest.raises(ValueError, match="augment.image_ops='gpu'"):
+    augment.augment_train(s, np.random.default_rng(0), cfg)
+  from sphere_jax.config import CHOICES
+
+  assert set(CHOICES["augment.image_ops"]) == set(augment.IMAGE_OPS)
 
 
 def test_rgb_noise_modes():
   s = make_sample(4)
+
   def run(mode, synthetic):
     cfg = default_config().augment
-    cfg.rgb_noise = mode
+    cfg.rgb_noise, cfg.image_ops = mode, "host"
     return augment.augment_train(s, np.random.default_rng(0), cfg, synthetic=synthetic)
 
   none, full = run("none", True), run("all", False)

@@ -2,6 +2,7 @@
 config files with `path:arg`, the named variants, and their table in docs/ablations.md."""
 
 import glob
+import json
 import os
 import re
 
@@ -332,3 +333,18 @@ def test_any_set_of_switches_sets_exactly_its_fields(data):
   if pairs:
     want["workdir"] = f"workdirs/default-{arg}"
   assert changed == want
+
+
+def test_device_image_ops_refuse_synthetic_only_noise_and_old_workdirs_keep_the_host(tmp_path):
+  c = default_config()
+  assert c.augment.image_ops == "device"
+  c.augment.rgb_noise = "synthetic"
+  with pytest.raises(ConfigError, match=r"augment\.rgb_noise='synthetic'.*augment\.image_ops"):
+    validate(c)
+  c.augment.image_ops = "host"  # VI-Net's CAMERA-only noise runs in the data workers
+  validate(c)
+  saved = default_config().to_dict()
+  del saved["augment"]["image_ops"]  # a workdir written before the field: the host ran them
+  with open(tmp_path / "config.json", "w") as f:
+    json.dump(saved, f)
+  assert config_lib.read_config(str(tmp_path)).augment.image_ops == "host"

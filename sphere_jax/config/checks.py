@@ -21,6 +21,7 @@ CHOICES = {
   "data.test_masks": ("gt", "mrcnn"),
   "data.draw": ("image", "instance"),  # data.pipeline.DRAW_MODES
   "augment.rgb_noise": ("all", "synthetic", "none"),  # data.augment.RGB_NOISE_MODES
+  "augment.image_ops": ("device", "host"),  # data.augment.IMAGE_OPS, data.device_augment
   # models.pointnet2 grouping; data.synthetic.hard.DIFFICULTIES
   "model.pointnet2.grouping": ("dense", "segment"),
   "model.tsnet.grouping": ("dense", "segment"),
@@ -141,6 +142,14 @@ def config_problems(config) -> list[str]:
   check("augment.ts_shift", lambda v: _is_number(v) and v >= 0, "a number >= 0 (metres)")
   check("augment.color_jitter", lambda v: isinstance(v, (tuple, list)) and len(v) == 4
         and all(_is_number(x) and x >= 0 for x in v), "4 numbers >= 0")  # fmt: skip
+  if _get(config, "augment.image_ops") == "device" and _get(config, "augment.rgb_noise") == (
+    "synthetic"
+  ):
+    problems.append(
+      "augment.rgb_noise='synthetic': the device image ops (augment.image_ops='device') add "
+      "the noise to every image or to none; use rgb_noise='all' (every training image "
+      "rendered), 'none', or augment.image_ops='host'"
+    )
   # Umeyama needs 3 non-collinear points per hypothesis.
   check("eval.ransac_sample_size", lambda v: _is_int(v) and v >= 3, "an integer >= 3")
   check("model.tsnet.head_mlp", lambda v: _int_tuple(v, length=2), "2 positive integers")

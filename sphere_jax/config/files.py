@@ -31,6 +31,8 @@ CONFIG_JSON = "config.json"
 LEGACY_VALUES = {
   # The encoder blocks were an unrolled loop (parameters per block, not stacked for nnx.scan).
   "model.scan_layers": False,
+  # The colour jitter and image noise ran in the data workers.
+  "augment.image_ops": "host",
 }
 
 

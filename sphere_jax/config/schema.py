@@ -179,6 +179,11 @@ def default_config() -> ml_collections.ConfigDict:
   # provider/nocs_dataset.py, the same group's code) | synthetic (CAMERA images only, VI-Net
   # provider/dataset.py) | none.
   c.augment.rgb_noise = "all"
+  # Where the colour jitter and the image noise run: device (inside the jitted train step,
+  # data/device_augment.py: batched on the accelerator, drawn from the step's key) | host (in
+  # the data workers, NumPy/OpenCV, data/augment.py). The same ops and distributions; 'device'
+  # takes rgb_noise all | none (the batch does not say which images are rendered).
+  c.augment.image_ops = "device"
   # Rotate the label of a y-symmetric category (bottle, bowl, can) to the canonical member of
   # its equivalence class (data/augment.py canonicalize_symmetric), so one target exists per
   # view. The per-axis object scale of the t/s network is `ts_scale` above.

@@ -10,7 +10,9 @@ What happens where (the paper's appendix cites VI-Net and AG-Pose; JiehongLin/VI
   (`canonicalize_symmetric`); colour jitter (`color_jitter`); then the predecessors' image
   noise (`rgb_noise.rgb_add_noise`: HSV scaling, blurs, pixel noise). Which steps run, and how
   strongly, is the `config.augment` section itself (`augment_train`'s `cfg`); the rotation
-  matrices come from `sphere_jax.geometry.rotations`.
+  matrices come from `sphere_jax.geometry.rotations`. The last two, the image steps, run here
+  only with `augment.image_ops='host'`; with 'device' (the default) the train step does them
+  on the accelerator (`device_augment.py`), with the same semantics and its own draws.
 - NOT here, but in the jitted train step (`sphere_jax.train.step`), with jax.random: the
   rotation branch's normalisation noise p <- (p - t - dt) / |s| * ds, dt ~ U(+-0.02)^3 m,
   ds ~ U(0.8, 1.2) (`config.augment.translation` / `.scale`), and the t/s network's VI-Net
@@ -192,6 +194,17 @@ def color_jitter(
 # Which training images get `rgb_noise.rgb_add_noise`: every one (AG-Pose), the rendered
 # CAMERA ones only (VI-Net), none.
 RGB_NOISE_MODES = ("all", "synthetic", "none")
+# Where the image steps (colour jitter, image noise) run: the train step (device_augment.py)
+# or here. A hand-built section without the field: here, as before the field existed.
+IMAGE_OPS = ("device", "host")
+
+
+def host_image_ops(cfg: ml_collections.ConfigDict) -> bool:
+  """Whether `augment_train` runs the image steps (`cfg.image_ops == 'host'`)."""
+  where = cfg.get("image_ops", "host")
+  if where not in IMAGE_OPS:
+    raise ValueError(f"augment.image_ops={where!r}: choose one of {', '.join(IMAGE_OPS)}")
+  return where == "host"
 
 
 def augment_train(
@@ -206,8 +219,9 @@ def augment_train(
     sample: from `sample_instance`.
     rng: the only randomness.
     cfg: the `config.augment` section, already validated when the config was loaded; reads
-      `rotation_deg`, `point_jitter`, `canonicalize`, `color_jitter` and `rgb_noise` (0 or all
-      zeros turns a step off). `translation`, `scale`, `ts_scale` and `ts_shift` are the train
+      `rotation_deg`, `point_jitter`, `canonicalize`, `image_ops`, `color_jitter` and
+      `rgb_noise` (0 or all zeros turns a step off; `image_ops='device'` leaves the last two
+      to the train step). `translation`, `scale`, `ts_scale` and `ts_shift` are the train
       step's and are not read here. None: the defaults (the paper's).
     synthetic: the sample comes from a rendered (CAMERA) image; `cfg.rgb_noise='synthetic'`
       adds the image noise to those only (VI-Net).
@@ -223,13 +237,15 @@ def augment_train(
     sample = perturb_rotation(sample, rng, max_deg=cfg.rotation_deg)
   if cfg.canonicalize:
     sample = canonicalize_symmetric(sample)
-  if any(cfg.color_jitter):
-    image, rgb = color_jitter(sample.image, sample.rgb, rng, *cfg.color_jitter)
-    sample = sample._replace(image=image, rgb=rgb)
   if cfg.rgb_noise not in RGB_NOISE_MODES:  # never a silent "no noise" for a typo
     raise ValueError(
       f"augment.rgb_noise={cfg.rgb_noise!r}: choose one of {', '.join(RGB_NOISE_MODES)}"
     )
+  if not host_image_ops(cfg):  # the train step draws and applies them (device_augment.py)
+    return sample
+  if any(cfg.color_jitter):
+    image, rgb = color_jitter(sample.image, sample.rgb, rng, *cfg.color_jitter)
+    sample = sample._replace(image=image, rgb=rgb)
   if cfg.rgb_noise == "all" or (cfg.rgb_noise == "synthetic" and synthetic):
     image, rgb = rgb_noise.rgb_add_noise(sample.image, sample.rgb, sample.pixel_index, rng)
     sample = sample._replace(image=image, rgb=rgb)

@@ -13,6 +13,8 @@ ground-truth pose. Inside the step (paper §3, VI-Net mode 'r' and 'ts'):
   these in its data loader after the point jitter and the +-20 deg pose perturbation, which
   happen here in the data workers first, so the order is VI-Net's. Because both networks share
   one sample here, the per-axis scaling, which distorts the shape, reaches the t/s net only.
+The crops' colour jitter and image noise run here too by default (`augment.image_ops`,
+data/device_augment.py), before both branches, as the data workers would have run them.
 Symmetric categories arrive with R already canonicalised by the data pipeline, so for them the
 t/s scaling axes are those of the canonical frame: an equally valid object frame of a
 y-symmetric object, in which the scaled size label stays the box of the scaled points (VI-Net
@@ -29,6 +31,7 @@ import optax
 from flax import nnx
 
 from sphere_jax import losses
+from sphere_jax.data import device_augment
 from sphere_jax.data.types import Batch
 from sphere_jax.models.functional import ModelDef, merge_model
 from sphere_jax.models.nocs_frame import nocs_targets, normalize_for_rotation
@@ -141,6 +144,11 @@ def train_step(
   """One optimizer step. Returns (new state, metrics dict of scalars)."""
   step_key = jax.random.fold_in(state.key, state.step)
   k_loss, k_dropout = jax.random.split(step_key)
+  # Colour jitter and image noise of the crops (`augment.image_ops='device'`), from their own
+  # fold of the step key; with no image step configured this adds nothing to the program.
+  if device_augment.device_active(config.augment):
+    key = device_augment.augment_key(state.key, state.step)
+    batch = device_augment.augment_batch(key, batch, config.augment)
 
   def loss_and_aux(params):
     model = merge_model(model_def, params, state.frozen, state.batch_stats)
