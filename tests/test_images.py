@@ -136,7 +136,13 @@ def test_paper_configs_fill_camera_training_depth_as_real(nocs_root, name):
   assert camera.source == "camera" and camera.depth_source == "composed" and camera.fill_holes
   assert all(s.fill_holes for s in sources)
   composed = images.load_depth(camera.depth_path(0))
-  np.testing.assert_array_equal(camera[0].depth, images.fill_missing(composed))
+  # The training reader yields crop windows: instance 0's mask pixels carry the filled depth.
+  from sphere_jax.data.sample import crop_window
+
+  window = camera[0]
+  rmin, rmax, cmin, cmax = crop_window(camera._table.bbox[0], *composed.shape)
+  filled = images.fill_missing(composed)[rmin:rmax, cmin:cmax].reshape(-1)
+  np.testing.assert_array_equal(window.mask_depth, filled[window.mask_index])
 
 
 def test_camera25_test_depth_is_composed_and_filled(nocs_root):

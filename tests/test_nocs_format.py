@@ -298,3 +298,35 @@ def test_synthetic_generator_output_reads_back(tmp_path):
     np.testing.assert_allclose(record.size, label.scales[i] * label.sizes[i], rtol=1e-6)
   image = nocs.NocsTestSource(root, "CAMERA25", masks="gt")[0]
   assert image.valid.any() and len(image.gt_class_ids) == len(image.class_ids)
+
+
+@pytest.mark.parametrize("source, fill", [("camera", False), ("real", False), ("real", True)])
+def test_window_items_sample_what_whole_records_sample(fixture, source, fill):
+  """windows=True (the training pipeline's reader): only the crop window is converted, and
+  `sample_window` of it is `sample_instance` of the whole image's record, bit for bit."""
+  from sphere_jax.data import sample as sample_lib
+  from sphere_jax.data.types import WindowInstance
+
+  root, _ = fixture
+  whole = nocs.NocsTrainSource(root, source, fill_holes=fill)
+  windows = nocs.NocsTrainSource(root, source, fill_holes=fill, windows=True)
+  for i in range(len(whole)):
+    record, window = whole[i], windows[i]
+    assert isinstance(window, WindowInstance) and window.source == record.source
+    for n, s in ((32, 16), (100_000, 24)):  # without and with replacement
+      a = sample_lib.sample_instance(record, n, s, np.random.default_rng(i))
+      b = sample_lib.sample_record(window, n, s, np.random.default_rng(i))
+      for name, x, y in zip(a._fields, a, b):
+        np.testing.assert_array_equal(x, y, err_msg=f"{name} of instance {i}")
+        assert x.dtype == y.dtype
+
+
+def test_window_items_skip_as_whole_records_do(broken):
+  prefix = os.path.join(broken, "real/train/scene_1/0000")
+  depth = cv2.imread(prefix + "_depth.png", cv2.IMREAD_UNCHANGED)
+  mask = cv2.imread(prefix + "_mask.png")
+  depth[mask[..., 2] == 1] = 0
+  write_png(prefix + "_depth.png", depth)
+  source = nocs.NocsTrainSource(broken, "real", windows=True)
+  assert source[0] is None
+  assert source.skips.files()["no depth under the mask"] == [prefix + "_mask.png (instance 1)"]

@@ -23,8 +23,16 @@ def dataset(tmp_path_factory):
   generate(str(root), 6, 0, seed=3, workers=1)
   png = nocs.NocsTrainSource(str(root), "camera")
   out = root / "records"
-  info = records.write_records(png, str(out), shard_size=4)  # several shards
+  info = records.write_records(png, str(out), shard_size=4, crop_size=32)  # several shards
   return png, records.RecordSource(str(out)), info
+
+
+def _assert_same(a, b, what):
+  assert (a is None) == (b is None), what
+  if a is not None:
+    for name, x, y in zip(a._fields, a, b):
+      np.testing.assert_array_equal(x, y, err_msg=f"{name} of {what}")
+      assert x.dtype == y.dtype, f"{name} of {what}"
 
 
 def test_record_samples_equal_png_samples_bit_for_bit(dataset):
@@ -32,14 +40,40 @@ def test_record_samples_equal_png_samples_bit_for_bit(dataset):
   usable = [png[i] for i in range(len(png))]
   usable = [r for r in usable if r is not None]
   assert len(rec) == len(usable) == info["num_records"] and len(info["shards"]) > 1
+  assert info["crop_size"] == 32 and rec[0].crop.shape == (32, 32, 3)
   for j, original in enumerate(usable):
+    window = rec[j]
     for num_points in (64, 100_000):  # without and with replacement
-      a = sample_lib.sample_instance(original, num_points, 32, np.random.default_rng(j))
-      b = sample_lib.sample_instance(rec[j], num_points, 32, np.random.default_rng(j))
-      assert (a is None) == (b is None)
-      if a is not None:
-        for name, x, y in zip(a._fields, a, b):
-          np.testing.assert_array_equal(x, y, err_msg=f"{name} of record {j}")
+      for crop_size in (32, 24):  # the stored crop, and a resize of the window
+        a = sample_lib.sample_instance(original, num_points, crop_size, np.random.default_rng(j))
+        b = sample_lib.sample_record(window, num_points, crop_size, np.random.default_rng(j))
+        _assert_same(a, b, f"record {j}")
+    # the general path on the window's image gives the same sample too
+    c = sample_lib.sample_instance(window.to_instance_record(), 64, 24, np.random.default_rng(j))
+    _assert_same(sample_lib.sample_instance(original, 64, 24, np.random.default_rng(j)), c, j)
+
+
+def test_format_1_records_of_earlier_versions_read_the_same(dataset):
+  """Format 1 was an np.savez archive of the same arrays (no stored crop); it still reads."""
+  import io
+
+  png, rec, _ = dataset
+  original = next(r for r in (png[i] for i in range(len(png))) if r is not None)
+  window = rec[0]
+  buf = io.BytesIO()
+  meta = np.concatenate(
+    [window.intrinsics, window.bbox, window.rotation.reshape(9).astype(np.float64),
+     window.translation, window.size,
+     [window.category, window.symmetric, window.handle_visible, window.rgb.shape[0]]]
+  )  # fmt: skip
+  np.savez(buf, rgb=window.rgb, mask_index=window.mask_index.astype(np.uint32),
+           mask_depth=window.mask_depth, meta=meta,
+           source=np.frombuffer(window.source.encode(), np.uint8))  # fmt: skip
+  old = records.decode_instance(buf.getvalue())
+  assert old.crop is None
+  for n in (64, 100_000):
+    a = sample_lib.sample_instance(original, n, 32, np.random.default_rng(5))
+    _assert_same(a, sample_lib.sample_record(old, n, 32, np.random.default_rng(5)), "format 1")
 
 
 def test_source_pickles_and_feeds_make_train_dataset(dataset):
@@ -78,12 +112,18 @@ def test_encode_decode_keeps_targets_and_window():
   rec = _record()
   back = records.decode_instance(records.encode_instance(rec))
   side = sample_lib.crop_window(rec.bbox, 60, 80)
-  assert back.rgb.shape == (side[1] - side[0],) * 2 + (3,)
+  assert back.rgb.shape == (side[1] - side[0],) * 2 + (3,) and back.crop is None
   assert back.source == rec.source and back.category == 4
   assert back.symmetric and not back.handle_visible
   for name in ("rotation", "translation", "size"):
     np.testing.assert_array_equal(getattr(back, name), getattr(rec, name))
-  assert back.mask.sum() == rec.mask.sum()
+  assert back.mask_index.size == rec.mask.sum()
+  again = back.to_instance_record()
+  assert again.mask.sum() == rec.mask.sum() and again.depth.shape == again.mask.shape
+  # a window re-encoded is the same record
+  assert records.encode_instance(back, 16) == records.encode_instance(rec, 16)
+  with pytest.raises(ValueError, match="record 3 of Y"):  # truncated bytes
+    records.decode_instance(records.encode_instance(rec)[:-5], "record 3 of Y")
 
 
 def test_bad_bytes_and_missing_root_raise_clear_errors(tmp_path):

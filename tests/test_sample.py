@@ -236,3 +236,23 @@ def test_bad_record_names_its_source():
     sample_lib.sample_instance(
       record._replace(bbox=np.array([5, 5, 5, 9])), 64, 32, np.random.default_rng(0)
     )
+
+
+def test_a_window_instance_that_does_not_fit_together_is_named():
+  from sphere_jax.data.types import WindowInstance
+
+  good = WindowInstance(
+    source="scene/7", rgb=np.zeros((8, 8, 3), np.uint8), mask_index=np.arange(20),
+    mask_depth=np.full(20, 0.5, np.float32), crop=None, intrinsics=np.array([500.0, 500, 4, 4]),
+    bbox=np.array([0, 0, 8, 8], np.int32), category=1, rotation=np.eye(3, dtype=np.float32),
+    translation=np.zeros(3, np.float32), size=np.ones(3, np.float32), symmetric=False,
+    handle_visible=True,
+  )  # fmt: skip
+  assert sample_lib.sample_window(good, 16, 4, np.random.default_rng(0)).points.shape == (16, 3)
+  for bad in (good._replace(mask_index=np.arange(70, 90)), good._replace(mask_depth=np.ones(3))):
+    with pytest.raises(ValueError, match="bad WindowInstance from 'scene/7'"):
+      sample_lib.sample_window(bad, 16, 4, np.random.default_rng(0))
+  skips = sample_lib.skip_log()
+  assert sample_lib.sample_window(good._replace(mask_depth=np.zeros(20, np.float32)), 16, 4,
+                                  np.random.default_rng(0), skips) is None  # fmt: skip
+  assert skips.files()["no_depth"] == ["scene/7"]

@@ -112,7 +112,8 @@ def _prepare_records(config: ml_collections.ConfigDict) -> None:
 
 
 def write_config_records(config: ml_collections.ConfigDict, out: str, **kwargs) -> dict:
-  """Writes the record shards of a single-source config's training set into `out`."""
+  """Writes the record shards of a single-source config's training set into `out`, with each
+  window's crop at the config's `model.crop_size` (the size its samples read)."""
   from sphere_jax.data import records
 
   if _check_name(config) == "real275":
@@ -121,6 +122,7 @@ def write_config_records(config: ml_collections.ConfigDict, out: str, **kwargs) 
       "housecat6d); real275 mixes CAMERA and REAL"
     )
   kwargs.setdefault("fingerprint", records_fingerprint(config))
+  kwargs.setdefault("crop_size", config.model.crop_size)
   sources, _ = _png_train_sources(config)
   return records.write_records(sources[0], out, **kwargs)
 
@@ -201,14 +203,17 @@ def _png_train_sources(config: ml_collections.ConfigDict):
   d = config.data
   name = _check_name(config)
   # CAMERA depth holes filled as REAL's when data.fill_holes_camera (AG-Pose, VI-Net).
+  # windows: only each instance's crop window is converted (the same samples, bit for bit).
   camera_kw = dict(
-    use_composed_depth=d.use_composed_depth, fill_holes=bool(d.get("fill_holes_camera", False))
+    use_composed_depth=d.use_composed_depth,
+    fill_holes=bool(d.get("fill_holes_camera", False)),
+    windows=True,
   )
   if name in ("synthetic", "camera25"):
     return [nocs.NocsTrainSource(d.root, "camera", **camera_kw)], None
   if name == "real275":
     camera = nocs.NocsTrainSource(d.root, "camera", **camera_kw)
-    real = nocs.NocsTrainSource(d.root, "real", fill_holes=d.fill_holes)
+    real = nocs.NocsTrainSource(d.root, "real", fill_holes=d.fill_holes, windows=True)
     return [camera, real], list(d.mix_ratio)
   return [housecat6d.HouseCat6DTrainSource(d.root, fill_holes=d.fill_holes)], None
 

@@ -1,8 +1,8 @@
 """grain input pipelines: training (shuffle, mix, sample, augment, batch, shard) and evaluation.
 
-A source is anything with `__len__` and `__getitem__(i) -> InstanceRecord` that pickles (grain
-workers are spawned processes): a format reader such as `formats.nocs.NocsTrainSource`, or a
-plain list of records.
+A source is anything with `__len__` and `__getitem__(i) -> InstanceRecord | WindowInstance`
+that pickles (grain workers are spawned processes): a format reader such as
+`formats.nocs.NocsTrainSource`, record shards (`records.RecordSource`), or a plain list.
 
 Training, per process:
 
@@ -182,7 +182,7 @@ class _TrainElement:
         skips.add("no_record", f"record {j} of {_describe(source)}")
         continue
       try:
-        sample = sample_lib.sample_instance(
+        sample = sample_lib.sample_record(
           record, self.num_points, self.crop_size, rng, skips=skips
         )
         if sample is not None:

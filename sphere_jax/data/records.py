@@ -2,37 +2,45 @@
 
 Decoding four PNGs per sample (colour, depth, mask, and the label pickle) caps a data worker at
 a few dozen samples/s. `write_records` does that decoding once and stores, per instance, only
-what `sample.sample_instance` reads: the square crop window of `sample.crop_window`, with
+what `sample.sample_window` reads: the square crop window of `sample.crop_window`, with
 
-  rgb          (w, w, 3) uint8   the window's pixels (full resolution: the crop is resized, and the
-                                 points coloured, from it at sample time exactly as before)
+  rgb          (w, w, 3) uint8   the window's pixels (full resolution: the points are coloured,
+                                 and the crop resized, from it at sample time exactly as before)
   mask_index   (P,) uint32       row-major flat indices of the instance's mask pixels in the window
   mask_depth   (P,) float32      their depth in metres (0 = invalid), as the reader produced it
+  crop         (S, S, 3) uint8   the window resized to the writer's crop size S (cv2 INTER_LINEAR,
+                                 as `sample_window` would: the same pixels); S = 0: none
   meta         (27,) float64     intrinsics shifted to the window (fx, fy, cx - cmin, cy - rmin),
                                  bbox in window coordinates, rotation (9), translation, size,
                                  category, symmetric, handle_visible, the window side w
   source       (L,) uint8        the image's file prefix (UTF-8), for error messages
 
-serialised with `np.savez` (uncompressed, no pickles) and written with grain's ArrayRecord
-(`array_record`, installed with grain), one file per `shard_size` instances.
+Format 2 lays these out raw (a 32-byte header: b"SJR2", P, w, S, L; then meta, mask_index,
+mask_depth, rgb, crop, source), read with `np.frombuffer` and no copy; format 1 (the shards of
+earlier versions) is the same arrays in an `np.savez` archive, still read. Both are written with
+grain's ArrayRecord (`array_record`, installed with grain), one file per `shard_size` instances,
+format 2 uncompressed (`RECORD_OPTIONS`): brotli (ArrayRecord's default, format 1's) halves the
+disk but its decompression was most of a record's read cost.
 
-`RecordSource(root)[i]` rebuilds the instance as an `InstanceRecord` of the window alone (image
-size w x w, zero depth off the mask). `sample.crop_window` of that record is the whole image, the
-shifted intrinsics give the same back-projection, and the pixels are those of the original, so
-`sample_instance` draws bit-for-bit the same `Sample` from the same generator as on the PNG
-source; `pipeline.make_train_dataset` takes a `RecordSource` in place of a format reader, with
-no other change. Instances the reader returns as None are not written.
+`RecordSource(root)[i]` is the instance as a `types.WindowInstance` (the window and its mask
+pixels); `sample.sample_window` draws from it bit-for-bit the same `Sample` from the same
+generator as `sample.sample_instance` on the PNG source's `InstanceRecord` (the window is the
+whole crop window, the shifted intrinsics give the same back-projection, the pixels are those of
+the original), without building the window's mask and depth images; `pipeline.make_train_dataset`
+takes a `RecordSource` in place of a format reader, with no other change. Instances the reader
+returns as None are not written.
 
 Fingerprint. `records_info.json` holds the fingerprint of what made the shards (`fingerprint`):
 sizes and modification times of the label, list and info files (*.pkl, *.txt, *.json) under the
 source's folders, digested per folder, plus settings that change a record (dataset name, root,
 depth choices, the synthetic generator's info file). Sampling settings (num_points, crop_size,
 augmentation) are not in it: records hold the instance before sampling, so one set of shards
-serves every sampling config. `check_fingerprint` compares a folder's shards with the inputs
-as they are now and names what changed; `sphere_jax.data.datasets.prepare` stops on a mismatch
-(never trains on stale shards, never overwrites them).
+serves every sampling config (the stored crop serves its size; others resize the window).
+`check_fingerprint` compares a folder's shards with the inputs as they are now and names what
+changed; `sphere_jax.data.datasets.prepare` stops on a mismatch (never trains on stale shards,
+never overwrites them).
 
-Written with (the CLI lives in `sphere_jax.data.build_records`, which knows the datasets):
+Written with (the CLI lives in `sphere_jax.cli.build_records`, which knows the datasets):
 
   python -m sphere_jax.cli.build_records --config configs/synthetic.py --out data/synthetic_records
 """
@@ -41,31 +49,43 @@ import hashlib
 import io
 import json
 import os
+import struct
 from typing import Any
 
 import numpy as np
 
 from sphere_jax.data import sample as sample_lib
-from sphere_jax.data.types import InstanceRecord
+from sphere_jax.data.types import InstanceRecord, WindowInstance
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READ_VERSIONS = (1, 2)
 INFO_FILE = "records_info.json"
 # (num_records,) int32: the image each record comes from (its `source` prefix), for the
 # training draw "a random image, then a random instance in it" (`pipeline.image_groups`).
 IMAGE_IDS_FILE = "image_ids.npy"
+# group 1: random access per record; uncompressed: a read is a copy (see the module doc).
+RECORD_OPTIONS = "group_size:1,uncompressed"
 _META_SIZE = 27
+_MAGIC = b"SJR2"
+_HEADER = struct.Struct("<4sIIII12x")  # magic, P, w, S, len(source); 32 bytes
 
 
-def encode_instance(record: InstanceRecord) -> bytes:
-  """One instance -> the bytes of its record (the crop window and targets, see module doc)."""
-  height, width = record.depth.shape
-  rmin, rmax, cmin, cmax = sample_lib.crop_window(record.bbox, height, width)
-  side = rmax - rmin
-  mask = np.asarray(record.mask[rmin:rmax, cmin:cmax], bool).reshape(-1)
-  index = np.flatnonzero(mask).astype(np.uint32)
-  depth = np.asarray(record.depth[rmin:rmax, cmin:cmax], np.float32).reshape(-1)[index]
-  fx, fy, cx, cy = (float(c) for c in record.intrinsics)
-  y1, x1, y2, x2 = (int(v) for v in record.bbox)
+def _window_arrays(record: InstanceRecord | WindowInstance):
+  """(rgb window, mask_index uint32, mask_depth float32, meta float64 (27,)) of an instance."""
+  if isinstance(record, WindowInstance):  # already its window (a reader's fast path)
+    side = record.rgb.shape[0]
+    rgb, index, depth = record.rgb, record.mask_index, record.mask_depth
+    intrinsics, bbox, rmin, cmin = record.intrinsics, record.bbox, 0, 0
+  else:
+    height, width = record.depth.shape
+    rmin, rmax, cmin, cmax = sample_lib.crop_window(record.bbox, height, width)
+    side = rmax - rmin
+    mask = np.asarray(record.mask[rmin:rmax, cmin:cmax], bool).reshape(-1)
+    index = np.flatnonzero(mask)
+    depth = np.asarray(record.depth[rmin:rmax, cmin:cmax], np.float32).reshape(-1)[index]
+    rgb, intrinsics, bbox = record.rgb[rmin:rmax, cmin:cmax], record.intrinsics, record.bbox
+  fx, fy, cx, cy = (float(c) for c in intrinsics)
+  y1, x1, y2, x2 = (int(v) for v in bbox)
   meta = np.concatenate(
     [
       [fx, fy, cx - cmin, cy - rmin, y1 - rmin, x1 - cmin, y2 - rmin, x2 - cmin],
@@ -75,39 +95,75 @@ def encode_instance(record: InstanceRecord) -> bytes:
       [record.category, bool(record.symmetric), bool(record.handle_visible), side],
     ]
   )
-  buf = io.BytesIO()
-  np.savez(
-    buf,
-    rgb=np.ascontiguousarray(record.rgb[rmin:rmax, cmin:cmax]),
-    mask_index=index,
-    mask_depth=depth,
-    meta=meta,
-    source=np.frombuffer(str(record.source).encode(), np.uint8),
-  )
-  return buf.getvalue()
+  index = np.asarray(index, np.uint32)
+  return np.ascontiguousarray(rgb, np.uint8), index, np.asarray(depth, np.float32), meta
 
 
-def decode_instance(data: bytes, where: str = "<record>") -> InstanceRecord:
-  """The bytes of a record -> the window's `InstanceRecord` (raises ValueError naming `where`)."""
+def encode_instance(record: InstanceRecord | WindowInstance, crop_size: int = 0) -> bytes:
+  """One instance -> the bytes of its format-2 record (see the module doc).
+
+  crop_size: also store the window resized to crop_size x crop_size (0: not).
+  """
+  rgb, index, depth, meta = _window_arrays(record)
+  crop = b""
+  if crop_size:
+    import cv2
+
+    size = (int(crop_size), int(crop_size))
+    crop = cv2.resize(rgb, size, interpolation=cv2.INTER_LINEAR).tobytes()
+  source = str(record.source).encode()
+  header = _HEADER.pack(_MAGIC, index.size, rgb.shape[0], int(crop_size), len(source))
+  parts = (header, meta.tobytes(), index.tobytes(), depth.tobytes(), rgb.tobytes(), crop, source)
+  return b"".join(parts)
+
+
+def _decode_v2(data: bytes, where: str):
+  _, count, side, crop_side, name_length = _HEADER.unpack_from(data)
+  layout = ((np.float64, _META_SIZE), (np.uint32, count), (np.float32, count),
+            (np.uint8, 3 * side * side), (np.uint8, 3 * crop_side * crop_side))  # fmt: skip
+  arrays, offset = [], _HEADER.size
+  for dtype, n in layout:
+    arrays.append(np.frombuffer(data, dtype, n, offset))  # views: no copy
+    offset += n * np.dtype(dtype).itemsize
+  if offset + name_length != len(data):
+    raise ValueError(f"{where}: {len(data)} bytes, but the header says {offset + name_length}")
+  meta, index, depth, rgb, crop = arrays
+  crop = crop.reshape(crop_side, crop_side, 3) if crop_side else None
+  return rgb.reshape(side, side, 3), index, depth, meta, crop, bytes(data[offset:]).decode()
+
+
+def _decode_v1(data: bytes):
+  with np.load(io.BytesIO(data), allow_pickle=False) as z:
+    rgb, index, depth, meta, source = (
+      z[k] for k in ("rgb", "mask_index", "mask_depth", "meta", "source")
+    )
+  return rgb, index, depth, meta, None, bytes(source).decode()
+
+
+def decode_instance(data: bytes, where: str = "<record>") -> WindowInstance:
+  """The bytes of a record (format 2 or 1) -> its `WindowInstance`.
+
+  Raises:
+    ValueError: naming `where`, for bytes that are no sphere_jax instance record.
+  """
   try:
-    with np.load(io.BytesIO(data), allow_pickle=False) as z:
-      rgb, index, depth, meta, source = (
-        z[k] for k in ("rgb", "mask_index", "mask_depth", "meta", "source")
-      )
+    if bytes(data[:4]) == _MAGIC:
+      rgb, index, depth, meta, crop, source = _decode_v2(data, where)
+    else:
+      rgb, index, depth, meta, crop, source = _decode_v1(data)
   except Exception as e:
     raise ValueError(f"{where}: not a sphere_jax instance record ({e!r})") from e
-  if meta.shape != (_META_SIZE,) or index.shape != depth.shape:
-    raise ValueError(f"{where}: bad record (meta {meta.shape}, {index.shape} vs {depth.shape})")
-  side = int(meta[26])
-  mask = np.zeros(side * side, bool)
-  mask[index] = True
-  full_depth = np.zeros(side * side, np.float32)
-  full_depth[index] = depth
-  return InstanceRecord(
-    source=bytes(source).decode(),
+  side = int(meta[26]) if meta.shape == (_META_SIZE,) else -1
+  if meta.shape != (_META_SIZE,) or index.shape != depth.shape or rgb.shape != (side, side, 3):
+    raise ValueError(
+      f"{where}: bad record (meta {meta.shape}, {index.shape} vs {depth.shape}, rgb {rgb.shape})"
+    )
+  return WindowInstance(
+    source=source,
     rgb=rgb,
-    depth=full_depth.reshape(side, side),
-    mask=mask.reshape(side, side),
+    mask_index=index.astype(np.int64),
+    mask_depth=depth,
+    crop=crop,
     intrinsics=meta[0:4].copy(),  # float64: keeps cx - cmin exact for the back-projection
     bbox=meta[4:8].astype(np.int32),
     category=int(meta[23]),
@@ -134,6 +190,7 @@ def write_records(
   limit: int | None = None,
   progress=None,
   fingerprint: dict | None = None,
+  crop_size: int = 0,
 ) -> dict:
   """Writes every usable instance of `source` (`__len__`, `__getitem__ -> InstanceRecord|None`).
 
@@ -144,6 +201,8 @@ def write_records(
     limit: write only the first `limit` instances of `source` (benchmarks, tests).
     progress: optional callable(done, total).
     fingerprint: `fingerprint(...)` of the inputs, stored in records_info.json.
+    crop_size: also store each window resized to this side (the config's `model.crop_size`:
+      its samples skip the resize); 0: the windows alone.
 
   Returns:
     The contents of records_info.json.
@@ -159,7 +218,7 @@ def write_records(
     if record is None:
       skipped += 1
     else:
-      encoded.append(encode_instance(record))
+      encoded.append(encode_instance(record, crop_size))
       images.append(str(record.source))
     if progress is not None:
       progress(i + 1, total)
@@ -170,7 +229,7 @@ def write_records(
   num_shards = -(-len(encoded) // shard_size)
   paths = _shard_paths(out, num_shards)
   for k, path in enumerate(paths):
-    writer = ArrayRecordWriter(path, "group_size:1")  # group 1: random access per record
+    writer = ArrayRecordWriter(path, RECORD_OPTIONS)
     for data in encoded[k * shard_size : (k + 1) * shard_size]:
       writer.write(data)
     writer.close()
@@ -182,6 +241,8 @@ def write_records(
     "source": f"{type(source).__name__}({getattr(source, 'root', '')!s})",
     "fingerprint": fingerprint,
     "image_ids": IMAGE_IDS_FILE,
+    "crop_size": int(crop_size),
+    "options": RECORD_OPTIONS,
   }
   _, first, image_ids = np.unique(np.asarray(images), return_index=True, return_inverse=True)
   rank = np.argsort(np.argsort(first, kind="stable"))  # images numbered in order of appearance
@@ -281,7 +342,7 @@ def check_fingerprint(root: str, now: dict) -> None:
 
 
 class RecordSource:
-  """Random access to the instances `write_records` wrote; items are window `InstanceRecord`s.
+  """Random access to the instances `write_records` wrote; items are `WindowInstance`s.
 
   Picklable (grain workers re-open the shards), so it goes wherever a format reader goes:
   `pipeline.make_train_dataset([RecordSource(root)], ...)`.
@@ -297,9 +358,11 @@ class RecordSource:
       )
     with open(info_path) as f:
       self.info = json.load(f)
-    if self.info.get("format_version") != FORMAT_VERSION:
+    if self.info.get("format_version") not in READ_VERSIONS:
       raise ValueError(
-        f"{info_path}: format_version {self.info.get('format_version')} != {FORMAT_VERSION}"
+        f"{info_path}: format_version {self.info.get('format_version')} is not one this "
+        f"version reads ({', '.join(map(str, READ_VERSIONS))}): delete the folder (train.py "
+        "rewrites it) or rewrite it with `python -m sphere_jax.cli.build_records`"
       )
     self._paths = [os.path.join(self.root, s) for s in self.info["shards"]]
     self._reader = None
@@ -324,7 +387,7 @@ class RecordSource:
       return None
     return np.load(os.path.join(self.root, self.info["image_ids"]), allow_pickle=False)
 
-  def __getitem__(self, index: int) -> InstanceRecord:
+  def __getitem__(self, index: int) -> WindowInstance:
     index = int(index)
     if not 0 <= index < len(self):
       raise IndexError(f"record index {index} out of range [0, {len(self)}) in {self.root}")

@@ -18,13 +18,16 @@ This is the per-instance step that training and inference share (docs/decisions.
    row S / w is a whole number and the float product rounds down (14 of the 3,120 rows of all
    40..480 windows at S = 224).
 
+`sample_window` is the same draw from a `WindowInstance` (record shards: the window and its
+mask pixels only), equal bit for bit; `sample_record` takes either.
+
 Everything here is NumPy/OpenCV: it runs in grain worker processes.
 """
 
 import numpy as np
 
 from sphere_jax.data.skips import SkipLog
-from sphere_jax.data.types import InstanceRecord, Sample
+from sphere_jax.data.types import InstanceRecord, Sample, WindowInstance
 
 # The test protocol keeps an instance when mask AND valid depth has more than this many pixels
 # (VI-Net / AG-Pose `TestDataset`: `np.sum(mask) > 16`). We apply it in training too.
@@ -187,6 +190,78 @@ def sample_instance(
     symmetric=np.asarray(record.symmetric, bool),
     handle_visible=np.asarray(record.handle_visible, bool),
   )
+
+
+def sample_window(
+  record: WindowInstance,
+  num_points: int,
+  crop_size: int,
+  rng: np.random.Generator,
+  skips: SkipLog | None = None,
+) -> Sample | None:
+  """`sample_instance` of a `WindowInstance`: the same `Sample` from the same generator.
+
+  The window is the whole crop window (rmin = cmin = 0), so the steps of `sample_instance`
+  reduce to: the mask pixels with depth are `mask_index[mask_depth > 0]` (ascending, as
+  `flatnonzero` lists them), the same `rng.choice`, the same float64 back-projection, and the
+  crop resized from the window, or the stored `crop` when it has the asked size (cv2.resize
+  of the same window: the same pixels).
+
+  Raises:
+    ValueError: naming `record.source`, for arrays that do not fit together.
+  """
+  side = record.rgb.shape[0]
+  index, depth = record.mask_index, record.mask_depth
+  if (
+    record.rgb.shape != (side, side, 3)
+    or record.rgb.dtype != np.uint8
+    or index.shape != depth.shape
+    or index.ndim != 1
+    or (index.size and not 0 <= int(index[0]) <= int(index[-1]) < side * side)
+  ):
+    raise ValueError(
+      f"bad WindowInstance from {record.source!r}: rgb {record.rgb.shape} {record.rgb.dtype}, "
+      f"mask_index {index.shape}, mask_depth {depth.shape}"
+    )
+  valid = depth > 0
+  choose = index[valid]
+  if choose.size <= MIN_VALID_PIXELS:
+    if skips is not None:
+      reason = "empty_mask" if not index.size else "no_depth" if choose.size == 0 else "few_pixels"
+      skips.add(reason, record.source)
+    return None
+  pick = rng.choice(choose.size, num_points, replace=choose.size <= num_points)
+  z = depth[valid][pick].astype(np.float64)
+  choose = choose[pick]
+  v, u = choose // side, choose % side  # window rows / columns: the image's, here
+
+  fx, fy, cx, cy = (float(c) for c in record.intrinsics)
+  points = np.stack([(u - cx) * z / fx, (v - cy) * z / fy, z], axis=-1).astype(np.float32)
+  rgb = record.rgb[v, u].astype(np.float32) / 255.0
+  image = record.crop
+  if image is None or image.shape[:2] != (crop_size, crop_size):
+    import cv2  # here, as in sample_instance
+
+    image = cv2.resize(record.rgb, (crop_size, crop_size), interpolation=cv2.INTER_LINEAR)
+  return Sample(
+    points=points,
+    rgb=rgb,
+    pixel_index=remap_pixel_index(v, u, side, crop_size),
+    image=image.astype(np.uint8),
+    category=np.asarray(record.category, np.int32),
+    rotation=np.asarray(record.rotation, np.float32),
+    translation=np.asarray(record.translation, np.float32),
+    size=np.asarray(record.size, np.float32),
+    symmetric=np.asarray(record.symmetric, bool),
+    handle_visible=np.asarray(record.handle_visible, bool),
+  )
+
+
+def sample_record(record, num_points: int, crop_size: int, rng, skips=None) -> Sample | None:
+  """`sample_window` for a `WindowInstance`, `sample_instance` for an `InstanceRecord`."""
+  if isinstance(record, WindowInstance):
+    return sample_window(record, num_points, crop_size, rng, skips)
+  return sample_instance(record, num_points, crop_size, rng, skips)
 
 
 def inference_rng(seed: int, index: int) -> np.random.Generator:

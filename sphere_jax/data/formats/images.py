@@ -45,7 +45,11 @@ def load_depth(path: str) -> np.ndarray:
   millimetres as channel 1 * 256 + channel 2 in OpenCV's BGR order, 32001 marking the
   background; those pixels become 0.
   """
-  raw = _imread(path, cv2.IMREAD_UNCHANGED)
+  return depth_metres(_imread(path, cv2.IMREAD_UNCHANGED), path)
+
+
+def depth_metres(raw: np.ndarray, path: str) -> np.ndarray:
+  """`load_depth`'s decoding of a depth file's pixels (any window of them) as read by OpenCV."""
   if raw.ndim == 3 and raw.shape[2] in (3, 4) and raw.dtype == np.uint8:
     # int32 first: uint8 * 256 would overflow under NumPy 2's casting rules.
     mm = raw[:, :, 1].astype(np.int32) * 256 + raw[:, :, 2]
@@ -62,7 +66,11 @@ def load_depth(path: str) -> np.ndarray:
 
 def load_mask(path: str) -> np.ndarray:
   """Reads an instance mask: (H, W) int32 instance ids (channel 2 of a colour PNG)."""
-  raw = _imread(path, cv2.IMREAD_UNCHANGED)
+  return mask_ids(_imread(path, cv2.IMREAD_UNCHANGED), path)
+
+
+def mask_ids(raw: np.ndarray, path: str) -> np.ndarray:
+  """`load_mask`'s decoding of a mask file's pixels (any window of them) as read by OpenCV."""
   if raw.ndim == 3:
     if raw.shape[2] < 3:
       raise ValueError(f"mask {path} has {raw.shape[2]} channels; expected 1, 3 or 4")
@@ -86,6 +94,28 @@ def check_size(path: str, array: np.ndarray, shape: tuple[int, int], reference: 
     raise ValueError(
       f"{path} is {array.shape[1]}x{array.shape[0]} (WxH) but {reference} is {shape[1]}x{shape[0]}"
     )
+
+
+class RawFrame(NamedTuple):
+  """The files of one view as OpenCV decodes them, before any conversion (`read_frame`)."""
+
+  bgr: np.ndarray  # (H, W, 3) uint8 BGR
+  depth: np.ndarray  # (H, W) uint16 or (H, W, 3|4) uint8 encoded depth (`depth_metres`)
+  mask: np.ndarray  # (H, W) or (H, W, C) instance ids (`mask_ids`)
+
+
+def read_frame(color_path: str, depth_path: str, mask_path: str) -> RawFrame:
+  """Decodes the three files of one view, checking their sizes as `load_frame` does.
+
+  The conversions (`depth_metres`, `mask_ids`, BGR -> RGB) are elementwise, so a reader that
+  needs only a window of the view converts only that window.
+  """
+  bgr = _imread(color_path, cv2.IMREAD_COLOR)
+  depth = _imread(depth_path, cv2.IMREAD_UNCHANGED)
+  check_size(depth_path, depth, bgr.shape[:2], color_path)
+  mask = _imread(mask_path, cv2.IMREAD_UNCHANGED)
+  check_size(mask_path, mask, bgr.shape[:2], color_path)
+  return RawFrame(bgr, depth, mask)
 
 
 class Frame(NamedTuple):

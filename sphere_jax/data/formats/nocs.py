@@ -16,13 +16,14 @@ import os
 import numpy as np
 
 from sphere_jax import config
+from sphere_jax.data import sample as sample_lib
 from sphere_jax.data.formats import images, labels
 from sphere_jax.data.formats.detections import TestImage, valid_detections
 from sphere_jax.data.formats.instance_table import InstanceTable, TableSource
 from sphere_jax.data.formats.labels import NocsLabel as NocsLabel
 from sphere_jax.data.formats.labels import write_label as write_label
 from sphere_jax.data.skips import SkipLog
-from sphere_jax.data.types import InstanceRecord
+from sphere_jax.data.types import InstanceRecord, WindowInstance
 
 # (fx, fy, cx, cy) of the two NOCS cameras.
 CAMERA_INTRINSICS = np.array([577.5, 577.5, 319.5, 239.5], np.float32)
@@ -77,6 +78,9 @@ class NocsTrainSource(TableSource):
       missing is an error, never a silent fall back (VI-Net's fall-back: docs/conventions.md#nocs).
     fill_holes: run `images.fill_missing` on every depth image (REAL275 in the predecessors).
     min_valid_pixels: an instance needs this many mask pixels with depth.
+    windows: items are `WindowInstance`s (the training pipeline's, and the record writer's,
+      fast path: only the crop window is converted, the same samples bit for bit), not
+      whole-image `InstanceRecord`s. Consecutive instances of one image decode it once.
   """
 
   def __init__(
@@ -87,7 +91,10 @@ class NocsTrainSource(TableSource):
     use_composed_depth: bool = True,
     fill_holes: bool = False,
     min_valid_pixels: int = 1,
+    windows: bool = False,
   ):
+    self.windows = windows
+    self._last = None  # (image position, RawFrame, filled depth or None, index): last decoded
     self.root = os.path.abspath(root)
     self.source = source
     self.intrinsics = intrinsics_for(source)
@@ -135,12 +142,39 @@ class NocsTrainSource(TableSource):
       return os.path.join(self.root, "camera_full_depths", entry + "_composed.png")
     return os.path.join(self.root, self.source, entry + "_depth.png")
 
-  def __getitem__(self, index: int) -> InstanceRecord | None:
+  def __getstate__(self):
+    return {**self.__dict__, "_last": None}  # a worker decodes its own images
+
+  def _raw(self, index: int) -> tuple[images.RawFrame, np.ndarray | None]:
+    """The decoded files of instance `index`'s image (and its filled depth), decoded once for
+    consecutive other instances of one image (the record writer visits them in order); the
+    same instance asked again is read again (its files may have changed)."""
+    image = int(self._table.image[index])
+    if self._last is None or self._last[0] != image or self._last[3] == index:
+      prefix = self.prefix(index)
+      depth_path = self.depth_path(index)
+      raw = images.read_frame(prefix + "_color.png", depth_path, prefix + "_mask.png")
+      filled = None
+      if self.fill_holes:
+        filled = images.fill_missing(images.depth_metres(raw.depth, depth_path))
+      self._last = (image, raw, filled, index)
+    self._last = (*self._last[:3], index)
+    return self._last[1], self._last[2]
+
+  def __getitem__(self, index: int) -> InstanceRecord | WindowInstance | None:
     index = self._checked(index)
+    if self.windows:
+      window = self._window(index)
+      if window is not None:
+        return window
     prefix = self.prefix(index)
-    frame = images.load_frame(
-      prefix + "_color.png", self.depth_path(index), prefix + "_mask.png", self.fill_holes
-    )
+    raw, filled = self._raw(index)
+    if filled is None:
+      depth = images.depth_metres(raw.depth, self.depth_path(index))
+    else:
+      depth = filled.copy()  # every record owns its arrays
+    ids = images.mask_ids(raw.mask, prefix + "_mask.png")
+    frame = images.Frame(np.ascontiguousarray(raw.bgr[:, :, ::-1]), depth, ids)
     mask = images.instance_mask(
       frame,
       int(self._table.instance_id[index]),
@@ -158,6 +192,49 @@ class NocsTrainSource(TableSource):
       mask=mask,
       intrinsics=self.intrinsics,
       symmetric_ids=SYMMETRIC_IDS,
+    )
+
+  def _window(self, index: int) -> WindowInstance | None:
+    """Instance `index` from its crop window alone, or None to let the whole image decide.
+
+    The window's pixels are converted exactly as `__getitem__` converts the whole image (each
+    conversion is per pixel, the hole filling runs on the whole depth), so `sample_window` of
+    this equals `sample_instance` of the whole image's record. When fewer than
+    `min_valid_pixels` (at least one) mask pixels inside the window have depth, pixels outside
+    it may still keep the instance: None, and `__getitem__` reads the whole image.
+    """
+    raw, filled = self._raw(index)
+    height, width = raw.bgr.shape[:2]
+    bbox = self._table.bbox[index]
+    rmin, rmax, cmin, cmax = sample_lib.crop_window(bbox, height, width)
+    rows, cols = slice(rmin, rmax), slice(cmin, cmax)
+    if filled is None:
+      depth = images.depth_metres(raw.depth[rows, cols], self.depth_path(index))
+    else:
+      depth = filled[rows, cols]
+    prefix = self.prefix(index)
+    mask = images.mask_ids(raw.mask[rows, cols], prefix + "_mask.png") == int(
+      self._table.instance_id[index]
+    )
+    if np.count_nonzero(mask & (depth > 0)) < max(self.min_valid_pixels, 1):
+      return None
+    mask_index = np.flatnonzero(mask)
+    fx, fy, cx, cy = (float(c) for c in self.intrinsics)
+    category = int(self._table.category[index])
+    return WindowInstance(
+      source=prefix,
+      rgb=np.ascontiguousarray(raw.bgr[rows, cols, ::-1]),
+      mask_index=mask_index,
+      mask_depth=np.ascontiguousarray(depth).reshape(-1)[mask_index],
+      crop=None,
+      intrinsics=np.array([fx, fy, cx - cmin, cy - rmin]),  # float64, exact: records' rule
+      bbox=(bbox - np.array([rmin, cmin, rmin, cmin])).astype(np.int32),
+      category=category,
+      rotation=self._table.rotation[index].copy(),
+      translation=self._table.translation[index].copy(),
+      size=self._table.size[index].copy(),
+      symmetric=category in SYMMETRIC_IDS,
+      handle_visible=bool(self._table.handle_visible[index]),
     )
 
 
