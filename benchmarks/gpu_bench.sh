@@ -21,6 +21,7 @@
 #   2. the bf16 compute switch: train step and inference at batch 64             (<= 100 s)
 #   3. encoder memory per attention kind at nside 8/16/32, and chunked train steps
 #      at nside 16 and 32, batch 16                                              (<= 120 s)
+#   4. the device image augmentation, ms per batch of 64 crops                   (<= 60 s)
 set -uo pipefail
 cd "$(dirname "$0")/.."
 PYTHON=${PYTHON:-python}
@@ -78,6 +79,13 @@ if [ "$REHEARSAL" != 1 ]; then  # stage 1 already went through every import and 
   run 120 attention_b16 --batch=16 --steps=5 --what=attention --attention_nsides=8,16,32 \
     --variants=old
 fi
+
+# The image augmentation inside the step (issue 24): the jitted colour jitter + rgb_add_noise of
+# a batch of 64 crops at the config's size (224 for the paper), ms per batch. Untested on a GPU.
+echo "== device augmentation"
+timeout $((60 * scale)) "$PYTHON" benchmarks/bench_pipeline.py --config="$CONFIG" --what=augment \
+  --fake_batch --augment_batch=64 --repeats=20 2>&1 | grep -v '^\[' \
+  | tee "$OUT_DIR/device_augmentation.txt" || echo "!! device augmentation: failed"
 
 echo "== tables"
 for f in "$OUT_DIR"/*/bench.md; do echo "-- $f"; cat "$f"; done

@@ -16,7 +16,8 @@ fraction of the pixels):
   pixels come from a NumPy port of OpenCV's line clipping and 8-connected iterator
   (`motion_offsets`, equal to cv2.line for every angle and length the draw can give), and the
   blur is the mean of those <= 16 shifted copies of the crop, not a 31 x 31 convolution.
-- Gaussian blur: dm-pix `gaussian_blur` (separable) on the reflect-101 padded crop, side 3 or 5.
+- Gaussian blur: OpenCV's (and dm-pix's) separable kernel as 5 taps per axis on the reflect-101
+  padded crop (`gaussian_blur` says why not dm-pix's convolution).
 - pixel noise: jax.random normal fields, truncated to uint8 as the reference's `astype` does.
 
 The decisions are drawn from the example's key, not from NumPy: the same distributions as
@@ -26,7 +27,6 @@ The decisions are drawn from the example's key, not from NumPy: the same distrib
 import functools
 from typing import NamedTuple
 
-import dm_pix
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -113,8 +113,13 @@ def hsv8_to_rgb(hsv: jax.Array) -> jax.Array:
   h = jnp.where(h >= 6.0, h - 6.0, h)
   sector = jnp.floor(h)
   f = h - sector
-  table = jnp.stack([v, v * (1 - s), v * (1 - s * f), v * (1 - s * (1 - f))], axis=-1)
-  out = jnp.take_along_axis(table, jnp.asarray(_SECTORS)[sector.astype(jnp.int32)], axis=-1)
+  table = (v, v * (1 - s), v * (1 - s * f), v * (1 - s * (1 - f)))
+  sector = sector.astype(jnp.int32)
+  # Elementwise selects, not a gather: XLA:CPU gathers per pixel run ~4x slower.
+  out = jnp.stack(
+    [jnp.select([sector == k for k in range(6)], [table[i] for i in _SECTORS[:, c]])
+     for c in range(3)], axis=-1,
+  )  # fmt: skip
   out = jnp.where((s == 0)[..., None], v[..., None], out)
   return jnp.clip(jnp.trunc(out * f32(255.0)), 0.0, 255.0)  # OpenCV 5 truncates here
 
@@ -226,16 +231,21 @@ def motion_blur(levels: jax.Array, angle, length) -> jax.Array:
 def gaussian_blur(levels: jax.Array, five, sigma) -> jax.Array:
   """cv2.GaussianBlur(side 5 if `five` else 3, sigma) of 8-bit levels, rounded.
 
-  OpenCV takes sigma 0 as 0.3 ((side - 1) / 2 - 1) + 0.8; dm-pix would not blur at all.
+  OpenCV's kernel (getGaussianKernel): exp(-x^2 / (2 sigma^2)), x = -r..r, normalised, applied
+  along rows then columns; sigma 0 reads as 0.3 ((side - 1) / 2 - 1) + 0.8 (OpenCV then uses
+  its binomial table, which this does not: a draw of exactly 0 has probability 2^-23). One
+  5-tap pass serves both sides (side 3: zero outer taps). Not dm-pix's `gaussian_blur`: its
+  depthwise convolution ran 40 ms per 224 x 224 crop on XLA:CPU, these taps a fraction of it.
   """
-
-  def blur(side):
-    r = side // 2
-    padded = jnp.pad(levels, ((r, r), (r, r), (0, 0)), mode="reflect")
-    s = jnp.where(sigma > 0, sigma, 0.3 * ((side - 1) * 0.5 - 1) + 0.8)
-    return dm_pix.gaussian_blur(padded, s, side, padding="VALID")
-
-  return _saturate(jnp.where(five, blur(5), blur(3)))
+  side = jnp.where(five, 5.0, 3.0)
+  sigma = jnp.where(sigma > 0, sigma, 0.3 * ((side - 1) * 0.5 - 1) + 0.8)
+  x = jnp.arange(-2.0, 3.0)
+  taps = jnp.where(jnp.abs(x) <= (side - 1) / 2, jnp.exp(-(x**2) / (2 * sigma**2)), 0.0)
+  taps = taps / jnp.sum(taps)
+  h, w, _ = levels.shape
+  padded = jnp.pad(levels, ((2, 2), (2, 2), (0, 0)), mode="reflect")  # BORDER_REFLECT_101
+  rows = sum(taps[k] * padded[:, k : k + w] for k in range(5))
+  return _saturate(sum(taps[k] * rows[k : k + h] for k in range(5)))
 
 
 def apply(levels: jax.Array, params: NoiseDraw, key: jax.Array) -> jax.Array:
