@@ -14,8 +14,8 @@ import time
 
 import jax.numpy as jnp
 import numpy as np
-
 import train_worker
+
 from sphere_jax.data import datasets
 from sphere_jax.train import loop
 from sphere_jax.train import step as step_lib
