@@ -11,11 +11,12 @@ and its points' colours with one draw (as on the host). Per example, in the host
    rounded to whole levels at the end;
 2. `rgb_noise` (`device_rgb_noise.rgb_add_noise`, AG-Pose's) when `augment.rgb_noise='all'`.
 
-dm-pix where it has the operation (grey levels, the hue shift, the Gaussian blur); jnp where
-it does not: dm-pix's brightness is additive and its contrast and saturation are TF's, not
-torchvision's. The draws come from the step's key (`augment_key`): reproducible, and a resumed
-run continues them. They are other numbers than the host's NumPy draws, from the same
-distributions (tests/test_device_augment.py compares the two). With every strength 0 and
+dm-pix where it has the operation (grey levels, the hue shift); jnp where it does not:
+dm-pix's brightness is additive and its contrast and saturation are TF's, not torchvision's
+(for the noise's steps device_rgb_noise.py says which and why). The draws come from the step's
+key (`augment_key`): reproducible, and a resumed run continues them. They are other numbers
+than the host's NumPy draws, from the same distributions (tests/test_device_augment.py compares
+the two). With every strength 0 and
 `rgb_noise='none'` (the CPU default) nothing here runs and nothing is drawn: the step is the
 program it was before, and the host draws are unchanged (the image steps come last there).
 

@@ -4,12 +4,13 @@ The device twin of `rgb_noise.py` (JiehongLin/VI-Net and Leeiieeo/AG-Pose
 `utils/data_utils.py` `rgb_add_noise`): the same decisions with the same distributions
 (`draw`), then the same steps on a crop held as float32 whole levels 0..255, each step rounded
 and saturated where OpenCV's 8-bit function rounds, so that at fixed parameters it equals the
-host op to the tolerances tests/test_device_rgb_noise.py states (at most one level, on a small
-fraction of the pixels):
+host op to the tolerances tests/test_device_rgb_noise.py states (each step within one level, on
+a small fraction of the pixels):
 
 - HSV scaling: OpenCV's 8-bit BGR -> HSV conversion written out (H in 2-degree steps, S from
-  its fixed-point division table: equal on all 2^24 colours), the reference's floor(S * f),
-  floor(V * f), and the 8-bit HSV -> BGR conversion (float32, truncated as OpenCV 5 does).
+  its fixed-point division table: equal on all 2^24 colours, checked once; the tests check
+  2^18), the reference's floor(S * f), floor(V * f), and the 8-bit HSV -> BGR conversion
+  (float32, truncated as OpenCV 5 does).
   dm-pix's float HSV would skip the 8-bit quantisation, which is part of the reference op.
 - sharpen and motion blur: `cv2.filter2D` (a correlation, anchor at the kernel centre, border
   BORDER_REFLECT_101, rounded). The motion kernel is `cv2.line` from the kernel centre: its
