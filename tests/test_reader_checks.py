@@ -55,6 +55,9 @@ def test_a_valid_label_reads_back(tmp_path):
     ("bboxes", _label(3)["bboxes"].T, r"field 'bboxes' has shape \(4, 3\), expected \(3, 4\)"),
     ("scales", np.array(["a", "b", "c"]), r"field 'scales' is not numeric"),
     ("model_list", ["a", "b"], r"field 'model_list' has 2 entries, expected 3"),
+    # Non-numeric fields are typed too: names are strings, not arrays or dicts.
+    ("model_list", ["a", np.zeros(3), "c"], r"field 'model_list' entry 1 is a ndarray"),
+    ("model_list", {"a": 1}, r"field 'model_list' is a dict, expected a list of names"),
   ],
 )
 def test_label_fields_of_the_wrong_shape_name_file_and_field(tmp_path, key, value, message):
@@ -158,6 +161,8 @@ def _result(n: int = 2) -> dict:
     (lambda r: r.update(pred_scores=np.array(["0.9", "0.5"])), r"pred_scores must be numbers"),
     (lambda r: r.update(gt_RTs=np.swapaxes(r["gt_RTs"], 1, 2)), r"gt_RTs of instance 0 has bottom"),
     (lambda r: r["pred_RTs"][1, :3, 0].__imul__(1.5), r"pred_RTs \(3x3 block.* instance 1"),
+    (lambda r: r.update(image_path=[1, 2]), r"field 'image_path' is a list, expected a path"),
+    (lambda r: r.update(gt_scales=np.array([["a"] * 3] * 2)), r"gt_scales must be numbers"),
   ],
 )
 def test_results_files_with_shifted_ids_string_scores_or_bad_poses_name_file_and_field(

@@ -1,15 +1,24 @@
-"""Tests of sphere_jax/io/safe_pickle.py: plain data loads, code never runs.
+"""Tests of sphere_jax/io/safe_pickle.py: plain data loads, code never runs, no pointer is read.
 
-Every payload's `__reduce__` would create a marker file if it ran; each test checks the marker is
-absent afterwards, so a refusal that came only after the call would fail.
+Every code payload's `__reduce__` would create a marker file if it ran; each test checks the
+marker is absent afterwards, so a refusal that came only after the call would fail. The
+memory-safety payloads (tests/pickle_payloads.py) run in a child process, so a crash (a pointer
+read from the file) fails the test instead of killing the suite.
 """
 
+import builtins
 import collections
+import functools
 import io
+import json
+import operator
 import os
 import pickle
 import re
+import signal
 import struct
+import subprocess
+import sys
 import zipfile
 
 import numpy as np
@@ -133,7 +142,16 @@ def test_real_formats_load_unchanged(tmp_path, protocol):
     "scalars": [np.float32(0.5), np.int64(-3), np.bool_(True), 1 + 2j, None],
     "fortran": np.asfortranarray(np.arange(6.0).reshape(2, 3)),
     "record": np.zeros(2, [("a", "<f4"), ("b", ">i2")]),
-    "objects": np.array(["a", 1, None], object),
+    "aligned": np.ones(2, np.dtype([("a", "u1"), ("b", "<f8")], align=True)),
+    "titled": np.ones(1, np.dtype({"names": ["a"], "formats": ["<f4"], "titles": ["A"]})),
+    "nested": np.ones(2, [("p", [("x", ">f8"), ("y", "<i4", (2,))]), ("s", "S3"), ("u", "<U2")]),
+    "subarray": np.arange(6.0).astype(np.dtype(("<f4", (3,)))),
+    "big_endian": np.arange(3, dtype=">f8"),
+    "zero_d": np.array(2.5),
+    "empty": np.zeros((0, 3), np.float32),
+    "complex": np.array([1 + 2j], np.complex64),
+    "strings": np.array(["mug", "bowl"]),
+    "void": np.zeros(2, "V3"),
     "ordered": collections.OrderedDict(a=1),
   }
   for obj in (_result_dict(), label, segmentation):
@@ -212,3 +230,139 @@ def test_the_pth_importer_uses_the_shared_allow_list(tmp_path):
     tc.CheckpointError, match=r"codec\.pth: refusing global '_codecs.encode' with codec"
   ):
     tc.read_torch_state_dict(path)
+
+
+# -- the allow-list, pinned ------------------------------------------------------------------
+
+_BOTH = lambda modules, name: {(m, name) for m in modules}  # noqa: E731
+PINNED_GLOBALS = {
+  *_BOTH(("builtins", "__builtin__"), "set"),
+  *_BOTH(("builtins", "__builtin__"), "frozenset"),
+  *_BOTH(("builtins", "__builtin__"), "bytearray"),
+  *_BOTH(("builtins", "__builtin__"), "complex"),
+  *_BOTH(("builtins", "__builtin__"), "object"),
+  *_BOTH(("builtins", "__builtin__"), "dict"),
+  *_BOTH(("builtins", "__builtin__"), "list"),
+  *_BOTH(("builtins", "__builtin__"), "tuple"),
+  *_BOTH(("builtins", "__builtin__"), "bytes"),
+  ("collections", "OrderedDict"),
+  ("_codecs", "encode"),
+  *_BOTH(("copyreg", "copy_reg"), "_reconstructor"),
+  ("numpy", "ndarray"),
+  ("numpy", "dtype"),
+  *_BOTH(("numpy.core.multiarray", "numpy._core.multiarray"), "_reconstruct"),
+  *_BOTH(("numpy.core.multiarray", "numpy._core.multiarray"), "scalar"),
+  *_BOTH(("numpy.core.numeric", "numpy._core.numeric"), "_frombuffer"),
+}
+
+
+def test_the_allow_list_is_exactly_the_documented_one():
+  """A global added to the list (eval, getattr, ...) fails here: the list is pinned, not sampled."""
+  assert set(safe_pickle.ALLOWED_GLOBALS) == PINNED_GLOBALS
+  torch_extra = {("torch._utils", "_rebuild_tensor_v2"), ("torch._utils", "_rebuild_parameter")}
+  assert set(tc._RestrictedUnpickler.allowed) == PINNED_GLOBALS | torch_extra
+  # NumPy's globals resolve to the checked stand-ins, never to NumPy's own functions.
+  from numpy._core import multiarray, numeric
+
+  resolved = set(map(id, safe_pickle.ALLOWED_GLOBALS.values()))
+  for raw in (np.dtype, np.ndarray, multiarray._reconstruct, multiarray.scalar):
+    assert id(raw) not in resolved
+  for raw in (numeric._frombuffer,):
+    assert id(raw) not in resolved
+
+
+class _Call:
+  def __init__(self, fn, *args):
+    self.fn, self.args = fn, args
+
+  def __reduce__(self):
+    return self.fn, self.args
+
+
+def _dangerous(marker):
+  """(payload, the global it names) for callables that run code or reach attributes."""
+  touch = f"open({str(marker)!r}, 'w').write('x')"
+  import subprocess as sp
+
+  return [
+    (_Call(eval, touch), "eval"),
+    (_Call(exec, touch), "exec"),
+    (_Call(compile, touch, "x", "exec"), "compile"),
+    (_Call(builtins.getattr, collections.OrderedDict(), "__class__"), "getattr"),
+    (_Call(builtins.__import__, "os"), "__import__"),
+    (_Call(sp.Popen, ["touch", str(marker)]), "Popen"),
+    (_Call(os.system, f"touch {marker}"), "system"),
+    (_Call(functools.partial, eval, touch), "partial"),
+    (_Call(operator.attrgetter, "system"), "attrgetter"),
+    (_Call(operator.methodcaller, "system", "x"), "methodcaller"),
+    (_Call(pickle.loads, pickle.dumps(1)), "loads"),
+    (_Call(np.load, str(marker)), "load"),
+    (_Call(np.frombuffer, b"\x00" * 8), "frombuffer"),
+    (_Call(builtins.open, str(marker), "w"), "open"),
+    (_Call(type, "X", (), {}), "type"),
+  ]
+
+
+@pytest.mark.parametrize("protocol", PROTOCOLS)
+def test_code_reaching_globals_are_refused_before_they_run(tmp_path, protocol):
+  marker = tmp_path / "pwned"
+  for payload, name in _dangerous(marker):
+    path = tmp_path / f"{name}.pkl"
+    path.write_bytes(pickle.dumps({"gt_class_ids": [1], "x": [payload]}, protocol=protocol))
+    refused = rf"{name}\.pkl: .*refusing global"
+    with pytest.raises(safe_pickle.UnsafePickleError, match=refused) as e:
+      safe_pickle.read(path)
+    assert e.value.global_name.endswith("." + name), (name, e.value.global_name)
+  assert not marker.exists()
+
+
+# -- memory safety: payloads in a child process ----------------------------------------------
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import pickle_payloads  # noqa: E402  (tests/, beside this file)
+
+_CHILD = os.path.join(os.path.dirname(os.path.abspath(__file__)), "pickle_payloads.py")
+
+
+def _run_child(folder) -> list[dict]:
+  """Reads every payload of `folder` in a child; fails naming the payload it crashed on."""
+  done = subprocess.run([sys.executable, _CHILD, str(folder)], capture_output=True, text=True,
+                        timeout=120)  # fmt: skip
+  lines = [json.loads(line) for line in done.stdout.splitlines()]
+  tried = [line["try"] for line in lines if "try" in line]
+  assert done.returncode == 0, (
+    f"the reader died (status {done.returncode}) on payload {tried[-1] if tried else '?'}: "
+    f"{done.stderr[-2000:]}"
+  )
+  assert lines[-1] == {"float32": "<f4", "done": True}  # NumPy's shared descriptors untouched
+  return [line for line in lines if "file" in line]
+
+
+@pytest.mark.parametrize("group", sorted(pickle_payloads.GROUPS))
+def test_memory_unsafe_payloads_are_refused_naming_the_construct(tmp_path, group):
+  expected = pickle_payloads.write_group(group, str(tmp_path))
+  reports = {r["file"]: r for r in _run_child(tmp_path)}
+  assert reports.keys() == expected.keys()
+  for name, construct in expected.items():
+    report = reports[name]
+    assert report["outcome"] == "refused", report
+    assert report["message"].startswith(f"{tmp_path / name}: payload: refusing "), report
+    assert construct in report["message"], (construct, report)
+
+
+def test_a_flags_cleared_payload_does_crash_an_unrestricted_unpickler(tmp_path):
+  """The oracle for the payloads above: with `pickle.load`, printing the array kills the process
+  (the object pointer it holds is 0x4141414141414141, from the file)."""
+  path = tmp_path / "payload.pkl"
+  obj = pickle_payloads.DTYPE_EDITS["flags_cleared_frombuffer"][0]
+  path.write_bytes(pickle.dumps(obj, protocol=2))
+  code = f"import pickle; a = pickle.load(open({str(path)!r}, 'rb')); print(repr(a))"
+  done = subprocess.run([sys.executable, "-c", code], capture_output=True, timeout=60)
+  assert done.returncode == -signal.SIGSEGV, done
+
+
+def test_bytes_is_only_the_empty_bytes_of_old_protocols():
+  assert safe_pickle.read(io.BytesIO(pickle.dumps(b"", protocol=2))) == b""
+  crafted = b"\x80\x02c__builtin__\nbytes\nJ\x00\x00\x00\x40\x85R."  # bytes(2**30): 1 GiB
+  with pytest.raises(safe_pickle.UnsafePickleError, match=r"'builtins.bytes' with arguments"):
+    safe_pickle.read(io.BytesIO(crafted))

@@ -103,7 +103,7 @@ def check_result_fields(result: Mapping[str, Any], source: str) -> None:
   Class ids must be 1-based (0 is NOCS's background id, never a detection or a GT instance:
   0-based ids would score every class as its neighbour), scores numbers, and each 4x4 pose
   [s R | t; 0 0 0 1] (VI-Net's all-zero-bottom "no pose" placeholder passes; validate_result
-  reads it).
+  reads it); every array field numbers and `image_path` a string.
   """
   for side in ("gt", "pred"):
     ids = np.asarray(result[f"{side}_class_ids"]).reshape(-1)
@@ -124,3 +124,11 @@ def check_result_fields(result: Mapping[str, Any], source: str) -> None:
   scores = np.asarray(result["pred_scores"])
   if scores.dtype.kind not in "biuf":
     raise ValueError(f"{source}: pred_scores must be numbers, got dtype {scores.dtype}")
+  for key in ("image_path",):  # the one text field the protocol reads (overlays, messages)
+    if key in result:
+      labels.text(result, key, source)
+  for key in (*REQUIRED_KEYS, "gt_handle_visibility", "gt_bboxes", "pred_bboxes"):
+    if key in result and np.asarray(result[key]).dtype.kind not in "biuf":
+      raise ValueError(
+        f"{source}: {key} must be numbers, got dtype {np.asarray(result[key]).dtype}"
+      )

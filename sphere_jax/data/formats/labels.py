@@ -81,6 +81,34 @@ def field(
   return array.reshape(shape)
 
 
+def text_list(raw: dict, key: str, path: str, n: int) -> list[str]:
+  """raw[key] as n strings (a list, a tuple or a 1-D string array), else a ValueError naming the
+  file and the field; absent: n empty strings."""
+  value = raw.get(key, [""] * n)
+  if isinstance(value, np.ndarray) and value.ndim == 1 and value.dtype.kind in "US":
+    value = value.tolist()
+  if not isinstance(value, (list, tuple)):
+    raise ValueError(f"{path}: field '{key}' is a {type(value).__name__}, expected a list of names")
+  bad = [i for i, v in enumerate(value) if not isinstance(v, (str, bytes))]
+  if bad:
+    raise ValueError(
+      f"{path}: field '{key}' entry {bad[0]} is a {type(value[bad[0]]).__name__}, expected a name"
+    )
+  if len(value) != n:
+    raise ValueError(f"{path}: field '{key}' has {len(value)} entries, expected {n}")
+  return [v.decode("latin1") if isinstance(v, bytes) else v for v in value]
+
+
+def text(raw: dict, key: str, path: str) -> str:
+  """raw[key] as a string (a path), else a ValueError naming the file and the field."""
+  value = raw[key]
+  if isinstance(value, bytes):  # a Python 2 str read as bytes
+    value = value.decode("latin1")
+  if not isinstance(value, str):
+    raise ValueError(f"{path}: field '{key}' is a {type(value).__name__}, expected a path string")
+  return value
+
+
 def _rows(values: np.ndarray) -> np.ndarray:
   """(n, ...) -> (n, prod(...)), also for n = 0."""
   return values.reshape(len(values), int(np.prod(values.shape[1:])))
@@ -182,13 +210,9 @@ def read_label(path: str, num_classes: int = 6) -> NocsLabel:
     rotations=field(raw, "rotations", path, np.float32, (n, 3, 3)),
     translations=field(raw, "translations", path, np.float32, (n, 3)),
     instance_ids=field(raw, "instance_ids", path, np.int32, (n,)),
-    model_list=list(raw.get("model_list", [""] * n)),
+    model_list=text_list(raw, "model_list", path, n),
     handle_visibility=field(raw, "handle_visibility", path, bool, (n,), np.ones(n)),
   )
-  if len(label.model_list) != n:
-    raise ValueError(
-      f"{path}: field 'model_list' has {len(label.model_list)} entries, expected {n}"
-    )
   check_label(path, label, num_classes)
   return label
 

@@ -256,7 +256,7 @@ class NocsTestSource:
   def __getitem__(self, index: int) -> TestImage:
     path = self.files[int(index)]
     data = self._read_results(path)
-    image_path = data["image_path"]
+    image_path = labels.text(data, "image_path", path)
     image_path = image_path[5:] if image_path.startswith("data/") else image_path
     prefix = os.path.join(self.root, image_path)
     mask_path = prefix + "_mask.png" if self.masks == "gt" else None  # mrcnn: not needed
