@@ -68,6 +68,18 @@ def resolve_config_names(argv: list[str], names: Sequence[str] = ("config",)) ->
     i += 1
   return out
 
+def program_name() -> str:
+  """How this tool was started, to repeat in a message: 'python train.py', 'sphere-jax train'
+  or 'python -m sphere_jax.cli.train'."""
+  program = sys.argv[0] if sys.argv and sys.argv[0] else "train.py"
+  if program.startswith("sphere-jax "):
+    return program
+  here = os.path.dirname(os.path.abspath(__file__))
+  if os.path.dirname(os.path.abspath(program)) == os.path.join(here, "cli"):
+    return f"python -m sphere_jax.cli.{os.path.splitext(os.path.basename(program))[0]}"
+  return f"python {program}"
+
+
 # absl's spellings of --help (absl/app.py HelpFlag, HelpshortFlag): answered before absl sees them.
 HELP_FLAGS = ("--help", "-help", "--helpshort", "-helpshort", "-?", "--help=true", "--help=1")
 _WIDTH = 100

@@ -1,6 +1,6 @@
-"""What the command lines print: quiet library logs, and one short message for an error.
+"""What the command lines print: quiet library logs, one short message for an error or a stop.
 
-`train.py` and `evaluate.py` run their work through `run_main`:
+Every tool's shell path (`command_line.run`) runs its work through `run_main`:
 
 * Library INFO logs (orbax's dozens of lines per checkpoint, JAX's "Unable to initialize
   backend 'tpu'" on a machine without one) are off: absl's verbosity is ERROR and Python
@@ -10,16 +10,24 @@
 * An exception ends the program with `error: <message>` as the last thing printed, a line on
   how to see the trace, and exit status 1. `--traceback` (or SPHERE_JAX_TRACEBACK=1) re-raises
   instead, printing the whole traceback. The message itself is the exception's text: the
-  project's errors name the file, key or checkpoint at fault.
+  project's errors name the file, key or checkpoint at fault. An error whose class sets
+  `one_line = True` (a workdir in use) prints its message alone.
+* Ctrl-C (SIGINT) and SIGTERM end the program with one line, `interrupted by Ctrl-C|SIGTERM`
+  and what the work in flight registered with `interrupt_note` (the training loop: "at step N;
+  the last checkpoint is step M", its tool: "resume with ..."), and exit status 130 / 143, the
+  shell's 128 + signal number. SIGTERM is raised as `Terminated`, a KeyboardInterrupt, so the
+  same clean-up runs for both (the training loop waits for the checkpoint in flight).
 """
 
+import contextlib
 import gc
 import logging
 import os
+import signal
 import sys
 import traceback
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 from absl import flags
 from absl import logging as absl_logging
@@ -82,19 +90,74 @@ def error_message(error: BaseException) -> str:
   return f"error: {prefix}{text}"
 
 
-def run_main(main: Callable[[], None]) -> None:
-  """Runs `main()`; an exception becomes a short message on stderr and exit status 1."""
-  quiet_logs()
+class Terminated(KeyboardInterrupt):
+  """SIGTERM, raised in the main thread like Ctrl-C's KeyboardInterrupt (`run_main`)."""
+
+
+def interrupt_status(error: KeyboardInterrupt) -> int:
+  """The shell's 128 + signal number: 130 for Ctrl-C (SIGINT), 143 for SIGTERM."""
+  return 128 + (signal.SIGTERM if isinstance(error, Terminated) else signal.SIGINT)
+
+
+_NOTES: list[str] = []  # what the interrupted work said, innermost first
+
+
+@contextlib.contextmanager
+def interrupt_note(describe: Callable[[], str | None]) -> Iterator[None]:
+  """While the block runs, an interrupt's line includes `describe()`: called as the interrupt
+  leaves the block (after the block's own clean-up), innermost block first."""
   try:
-    main()
-    _finish_shared_memory_deletes()
-    return
-  except (KeyboardInterrupt, SystemExit):
+    yield
+  except KeyboardInterrupt:
+    try:
+      note = describe()
+    except Exception:  # noqa: BLE001 (a note must never replace the interrupt)
+      note = None
+    if note:
+      _NOTES.append(note)
     raise
+
+
+def interrupt_message(error: KeyboardInterrupt) -> str:
+  """`interrupted by Ctrl-C|SIGTERM` and the notes of the blocks it left."""
+  how = "SIGTERM" if isinstance(error, Terminated) else "Ctrl-C"
+  head, notes = f"interrupted by {how}", list(_NOTES)
+  if notes and notes[0].startswith(("at ", "while ", "during ")):  # where: "... at step 5"
+    head = f"{head} {notes.pop(0)}"
+  return "; ".join([head, *notes])
+
+
+def _raise_terminated(signum, frame):
+  del signum, frame
+  raise Terminated()
+
+
+def run_main(main: Callable[[], None]) -> None:
+  """Runs `main()`; an exception becomes a short message on stderr and exit status 1, Ctrl-C
+  and SIGTERM one `interrupted ...` line and exit status 130 / 143."""
+  quiet_logs()
+  _NOTES.clear()
+  previous = signal.signal(signal.SIGTERM, _raise_terminated)
+  hint = True
+  try:
+    try:
+      main()
+      _finish_shared_memory_deletes()
+      return
+    finally:
+      signal.signal(signal.SIGTERM, previous)
+  except SystemExit:
+    raise
+  except KeyboardInterrupt as e:
+    if wants_traceback():
+      raise
+    message, status, hint = interrupt_message(e), interrupt_status(e), False
+    traceback.clear_frames(e.__traceback__)
   except Exception as e:
     if wants_traceback():
       raise
-    message = error_message(e)
+    message, status = error_message(e), 1
+    hint = not getattr(e, "one_line", False)
     # The traceback's frames hold the arrays in flight (grain's batches live in shared memory
     # and are unlinked when freed): free them now, or the interpreter's exit leaks them and
     # Python's resource_tracker prints "leaked shared_memory objects" after our message.
@@ -103,9 +166,10 @@ def run_main(main: Callable[[], None]) -> None:
   _finish_shared_memory_deletes()
   sys.stdout.flush()
   print(message, file=sys.stderr)
-  print(f"(the full traceback: --traceback or {TRACEBACK_ENV}=1)", file=sys.stderr)
+  if hint:
+    print(f"(the full traceback: --traceback or {TRACEBACK_ENV}=1)", file=sys.stderr)
   sys.stderr.flush()
-  raise SystemExit(1)
+  raise SystemExit(status)
 
 
 def _finish_shared_memory_deletes() -> None:

@@ -117,6 +117,54 @@ def test_sigkill_and_resume_is_bitwise_identical(base, tmp_path):
   assert sorted(_losses(full)) == [2, 4, 6, 8]
 
 
+def test_a_second_run_into_the_workdir_and_sigterm_each_stop_in_one_line(base, tmp_path):
+  """One run per workdir: a second train (a --resume, the dangerous retry) stops naming the
+  first's pid before writing anything; SIGTERM then ends the first in one line, exit 143,
+  after its checkpoint 4, which stays intact, and the lock is gone."""
+  config_file = os.path.join(base, "tiny_config.py")
+  if not os.path.exists(config_file):
+    train_worker.write_config_file(config_file, train_worker.synthetic_root(base))
+  workdir = str(tmp_path / "busy")
+  proc = subprocess.Popen(
+    [sys.executable, train_worker.__file__, "train", "--config", config_file,
+     "--workdir", workdir, "--slow_after", "4:60"],
+    env=train_worker.subprocess_env(os.path.join(base, "compile_cache")),
+    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=base,
+  )  # fmt: skip
+  try:
+    deadline = time.monotonic() + 400
+    while not os.path.isdir(os.path.join(workdir, "checkpoints", "4")):
+      assert proc.poll() is None, proc.communicate()
+      assert time.monotonic() < deadline, "no checkpoint 4 within 400 s"
+      time.sleep(0.05)
+    before = {name: os.path.getmtime(os.path.join(workdir, name)) for name in os.listdir(workdir)}
+    second = train_worker.run_train(base, workdir, "--resume", config=False, check=False)
+    assert second.returncode == 1
+    assert second.stderr.strip().splitlines() == [
+      f"error: {workdir} is in use by another training run: pid {proc.pid} since "
+      + second.stderr.split(" since ", 1)[1].strip()
+    ]
+    assert "(the lock: " in second.stderr and "Traceback" not in second.stderr
+    after = {name: os.path.getmtime(os.path.join(workdir, name)) for name in os.listdir(workdir)}
+    assert after == before  # nothing written by the second run
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=120)
+  finally:
+    if proc.poll() is None:
+      proc.kill()
+  assert proc.returncode == 143, err
+  assert err.strip().splitlines()[-1] == (
+    f"interrupted by SIGTERM at step 4; the last checkpoint is step 4; resume with: python "
+    f"{os.path.join(train_worker.REPO_ROOT, 'train.py')} --workdir {workdir} --resume"
+  )
+  assert len([line for line in err.splitlines() if line.strip()]) == 1
+  assert sorted(d for d in os.listdir(os.path.join(workdir, "checkpoints")) if d.isdigit()) == [
+    "4"
+  ]
+  assert int(_restore(train_worker.synthetic_root(base), workdir, 4).step) == 4  # intact
+  assert "train.lock" not in os.listdir(workdir)
+
+
 def test_run_writes_config_metrics_and_curves(base):
   workdir = train_worker.trained_workdir(base)
   config = config_lib.read_config(workdir)

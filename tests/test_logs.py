@@ -150,3 +150,48 @@ def test_orbax_abandoned_read_logs_are_dropped_and_other_asyncio_errors_kept():
     record("Task exception was never retrieved\nfuture: <Task x>")
   )
   assert logs._drop_orbax_leftover_logs(record("Unclosed client session"))
+
+
+# Registers two notes (outer, inner), then signals itself: SIG=INT | TERM. ONE_LINE=1 fails
+# with an error whose class asks for its message alone instead.
+INTERRUPT_PROGRAM = textwrap.dedent(
+  """
+  import os, signal, time
+  from absl import app
+  from sphere_jax import logs
+
+  class Busy(RuntimeError):
+    one_line = True
+
+  def work():
+    if os.environ.get("ONE_LINE") == "1":
+      raise Busy("w is in use by another training run: pid 1")
+    with logs.interrupt_note(lambda: "resume with: x --resume"):
+      with logs.interrupt_note(lambda: "at step 5; the last checkpoint is step 4"):
+        try:
+          os.kill(os.getpid(), getattr(signal, "SIG" + os.environ["SIG"]))
+          time.sleep(30)
+        finally:
+          print("cleaned up", flush=True)  # the clean-up of the interrupted block runs
+
+  app.run(lambda argv: logs.run_main(work))
+  """
+)
+
+
+def test_ctrl_c_and_sigterm_end_in_one_line_with_the_notes_and_the_shell_status(tmp_path):
+  script = tmp_path / "interrupted.py"
+  script.write_text(INTERRUPT_PROGRAM)
+  env = dict(os.environ, PYTHONPATH=train_worker.REPO_ROOT)
+  for sig, status, how in (("INT", 130, "Ctrl-C"), ("TERM", 143, "SIGTERM")):
+    done = subprocess.run([sys.executable, str(script)], env=dict(env, SIG=sig), cwd=tmp_path,
+                          capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert done.returncode == status, done.stderr
+    assert done.stdout == "cleaned up\n"
+    assert done.stderr.splitlines() == [
+      f"interrupted by {how} at step 5; the last checkpoint is step 4; resume with: x --resume"
+    ]
+  done = subprocess.run([sys.executable, str(script)], env=dict(env, ONE_LINE="1"), cwd=tmp_path,
+                        capture_output=True, text=True, timeout=60)  # fmt: skip
+  assert done.returncode == 1
+  assert done.stderr.splitlines() == ["error: w is in use by another training run: pid 1"]

@@ -203,6 +203,8 @@ def test_tables_and_plot_are_written(tmp_path):
 FAKE_PYTHON = """#!{python}
 import json, os, sys
 script, args = os.path.basename(sys.argv[1]), sys.argv[2:]
+if sys.argv[1] == "-m":  # the study runs the installed tools: python -m sphere_jax.cli.<tool>
+  script, args = sys.argv[2].rsplit(".", 1)[1] + ".py", sys.argv[3:]
 with open(os.environ["FAKE_LOG"], "a") as f:
   f.write(json.dumps([script, *args]) + "\\n")
 workdir = args[args.index("--workdir") + 1]
@@ -281,9 +283,9 @@ def test_run_one_trains_resumes_and_skips_by_what_is_on_disk(tmp_path, monkeypat
   assert result.status == "ran"
   calls = [json.loads(line) for line in log.read_text().splitlines()][-2:]
   assert calls[0][:3] == ["evaluate.py", "--workdir", workdir] and "--config" not in calls[0]
-  assert calls[1][calls[1].index("--config") :] == [
-    "--config", "base.py", "--config.train.num_steps=3", "--config.loss.name=l2",
-    "--config.seed=3", "--config.data.root=data/hard", "--out", os.path.join(workdir, "eval_hard"),
+  assert calls[1] == [  # the run's config.json with the split's overrides, no --config file
+    "evaluate.py", "--workdir", workdir, "--overlays", "0", "--config.data.root=data/hard",
+    "--out", os.path.join(workdir, "eval_hard"),
   ]  # fmt: skip
   assert execute.evaluated(workdir, hard)
 
@@ -324,7 +326,8 @@ def test_cli_config_overrides_become_the_fixed_overrides_of_every_run(tmp_path, 
   assert stored["sets"] == [["train.num_steps", "5"], jitter]
   # Each run's train.py gets them back as --config overrides, which parse to the same values.
   flags = [plan.Override(k, v).flag() for k, v in stored["sets"]]
-  config = plan.apply_overrides(plan.make_plan(base, [], [], [1], False)[1], stored["sets"])
+  sets = [plan.Override(k, v) for k, v in stored["sets"]]
+  config = plan.apply_overrides(plan.make_plan(base, [], [], [1], False)[1], sets)
   assert flags[0] == "--config.train.num_steps=5" and config.train.num_steps == 5
   assert config.augment.color_jitter == (0.1, 0.2, 0.3, 0.0)
   # Other overrides for the same folder: refused, naming what differs.
@@ -398,3 +401,23 @@ def test_killed_study_resumes_without_redoing_finished_runs(tmp_path):
     cmd[:-1] + ["train.keep_checkpoints=2,3,4"], capture_output=True, text=True, **kw
   )
   assert refused.returncode == 2 and "--extend" in refused.stderr
+
+
+def test_an_interrupted_study_lets_its_run_end_cleanly(monkeypatch):
+  """SIGTERM of the study is passed on to its run at once (which then exits 143 after its own
+  clean-up); after a Ctrl-C the run, which got it too, may end by itself, else it is passed on."""
+  from sphere_jax import logs
+
+  child = (
+    "import signal, sys, time\n"
+    "signal.signal(signal.SIGTERM, lambda *a: sys.exit(143))\n"
+    "print('ready', flush=True)\n"
+    "time.sleep(60)\n"
+  )
+  for interrupt, status in ((logs.Terminated(), 143), (KeyboardInterrupt(), -signal.SIGINT)):
+    monkeypatch.setattr(execute, "CTRL_C_GRACE_S", 0.2)
+    proc = subprocess.Popen([sys.executable, "-c", child], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline() == "ready\n"
+    start = time.monotonic()
+    assert execute._stop_child(proc, interrupt) == status
+    assert time.monotonic() - start < 30

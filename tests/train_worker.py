@@ -7,8 +7,8 @@ As a module (imported by tests/test_train_*.py, test_checkpoint_resume.py, test_
   subprocess_env(...)          the environment of a worker subprocess (devices, compile cache)
 
 As a script (the subprocess tests):
-  python tests/train_worker.py train --config FILE --workdir DIR [--resume] [--slow_after K]
-      train.py's own main(); --slow_after K sleeps before every step after the K-th (a
+  python tests/train_worker.py train --config FILE --workdir DIR [--resume] [--slow_after K[:S]]
+      train.py's own main(); --slow_after K sleeps (S s) before every step after the K-th (a
       deterministic window in which the test can SIGKILL the run); --fail_writes makes every
       checkpoint save raise OSError(ENOSPC) and curves.png raise OSError(EROFS) (a full or
       read-only disk mid-run). Both faults are scripts/fault_injection.py's.
@@ -172,8 +172,8 @@ def trained_workdir(base: str) -> str:
 
 def _run_train(argv: list[str]) -> None:
   """train.py's command line as the shell runs it, after the worker's own two flags:
-  --slow_after=K (sleep before each step after the K-th) and --fail_writes (checkpoint and
-  curve writes fail)."""
+  --slow_after=K[:S] (sleep S seconds, default 2, before each step after the K-th) and
+  --fail_writes (checkpoint and curve writes fail)."""
   sys.path.insert(0, os.path.join(REPO_ROOT, "scripts"))
   import fault_injection  # scripts/fault_injection.py, shared with the fault drill
 
@@ -182,8 +182,8 @@ def _run_train(argv: list[str]) -> None:
   rest, args = [], iter(argv)
   for arg in args:
     if arg == "--slow_after" or arg.startswith("--slow_after="):
-      after = arg.split("=", 1)[1] if "=" in arg else next(args)
-      fault_injection.slow_batches(after=int(after), seconds=2.0)
+      after, _, seconds = (arg.split("=", 1)[1] if "=" in arg else next(args)).partition(":")
+      fault_injection.slow_batches(after=int(after), seconds=float(seconds or 2.0))
     elif arg == "--fail_writes":
       fault_injection.break_writes()
     else:

@@ -4,7 +4,6 @@ The plan, the runs and the tables: the package sphere_jax/study/ (its docstring 
 flags' meaning); docs/ablations.md shows the study of the paper's ablations.
 """
 
-import fcntl
 import os
 import re
 import sys
@@ -12,7 +11,8 @@ import sys
 from absl import flags
 from ml_collections import config_flags
 
-from sphere_jax import command_line
+from sphere_jax import command_line, logs
+from sphere_jax.io import workdir_lock
 from sphere_jax.study import execute, plan
 
 USAGE = """\
@@ -92,8 +92,6 @@ def override_texts(config_flag) -> list[str]:
 
 
 def run_study(fv: flags.FlagValues) -> int:
-  from sphere_jax.study import table  # matplotlib: not imported for --help
-
   try:
     base = fv["config"].config_filename
     new_plan, config = plan.make_plan(
@@ -112,23 +110,29 @@ def run_study(fv: flags.FlagValues) -> int:
       print(run.name, " ".join(o.flag() for o in run.overrides))
     return 0
 
-  os.makedirs(fv.out, exist_ok=True)
-  lock = open(os.path.join(fv.out, "study.lock"), "w")  # noqa: SIM115 (held until exit)
-  try:
-    fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-  except BlockingIOError:
-    print(
-      f"study: {fv.out} is in use by another study process (or by a run it left behind)",
-      file=sys.stderr,
-    )
+  try:  # held until exit; the runs inherit it (a run orphaned by a kill of the study holds it)
+    lock = workdir_lock.acquire(fv.out, "study.lock", what="study")
+  except workdir_lock.WorkdirInUse as e:
+    print(f"study: {e}", file=sys.stderr)
     return 2
+  with lock:
+    return _run_plan(fv, study, runs, splits, lock)
+
+
+def _run_plan(fv, study, runs, splits, lock) -> int:
+  from sphere_jax.study import table  # matplotlib: not imported for --help
+
   plan.write_plan(fv.out, study)
   failed = []
   if not fv.table_only:
     sets = tuple(plan.Override(k, v) for k, v in study["sets"])
     for i, run in enumerate(runs):
       print(f"[{i + 1}/{len(runs)}] {run.name} ...", flush=True)
-      result = execute.run_one(fv.out, study["base"], sets, run, tuple(splits), lock.fileno())
+      note = lambda run=run: (  # noqa: E731
+        f"during run {run.name}; finished runs are kept: run the same command again to continue"
+      )
+      with logs.interrupt_note(note):
+        result = execute.run_one(fv.out, study["base"], sets, run, tuple(splits), lock.fileno())
       print(f"[{i + 1}/{len(runs)}] {run.name}: {result.status} ({result.message})", flush=True)
       if result.status == "failed":
         failed.append(run.name)

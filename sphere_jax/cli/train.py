@@ -17,7 +17,7 @@ import os
 
 from absl import flags
 
-from sphere_jax import command_line
+from sphere_jax import command_line, logs
 
 USAGE = """\
 Trains SpherePose into --workdir: config.json, checkpoints/, metrics.jsonl, TensorBoard events.
@@ -78,6 +78,37 @@ def resolve_config(fv: flags.FlagValues):
   return config, workdir
 
 
+LOCK_FILE = "train.lock"
+
+
+def lock_workdir(workdir: str):
+  """The workdir's lock for this run (process 0 of a multi-host run takes it; the others get
+  None): a second run into it stops naming this one's pid. Taken before anything is written."""
+  from sphere_jax.io import workdir_lock
+  from sphere_jax.train import parallel
+
+  if not parallel.is_lead_by_environment():
+    return None
+  lock = workdir_lock.acquire(workdir, LOCK_FILE, what="training run", remove=True)
+  if lock.previous:
+    print(
+      f"note: took over the lock of {workdir_lock.describe(lock.previous)}, which ended "
+      "without releasing it (killed?)"
+    )
+  return lock
+
+
+def resume_note(workdir: str) -> str:
+  """What an interrupted run says to continue it (`logs.interrupt_note`)."""
+  import shlex
+
+  from sphere_jax.config import files
+
+  if not os.path.isfile(os.path.join(workdir, files.CONFIG_JSON)):
+    return f"nothing was saved in {workdir}: run the same command again"
+  return f"resume with: {command_line.program_name()} --workdir {shlex.quote(workdir)} --resume"
+
+
 def train_from_flags(fv: flags.FlagValues) -> int:
   from sphere_jax import compile_cache
   from sphere_jax.data import datasets
@@ -87,9 +118,15 @@ def train_from_flags(fv: flags.FlagValues) -> int:
   compile_cache.enable()  # $SPHERE_JAX_CACHE=off disables it
   config, workdir = resolve_config(fv)
   image_features.require_pretrained(config)  # before data preparation (minutes on real data)
-  datasets.prepare(config)
-  print(f"training {config.data.name} in {workdir}")
-  loop.train(config, workdir, resume=fv.resume, step=fv.step)
+  lock = lock_workdir(workdir)
+  try:
+    with logs.interrupt_note(lambda: resume_note(workdir)):
+      datasets.prepare(config)
+      print(f"training {config.data.name} in {workdir}")
+      loop.train(config, workdir, resume=fv.resume, step=fv.step)
+  finally:
+    if lock is not None:
+      lock.release()
   print(f"trained; checkpoints in {os.path.join(workdir, 'checkpoints')}")
   return 0
 

@@ -17,11 +17,13 @@ run was interrupted and that its wall time is a lower bound. Subprocess output g
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
 from typing import NamedTuple
 
+from sphere_jax import logs
 from sphere_jax.io import atomic_write
 from sphere_jax.study.plan import Override, RunSpec
 
@@ -29,6 +31,8 @@ from sphere_jax.study.plan import Override, RunSpec
 TRAIN = ("-m", "sphere_jax.cli.train")
 EVALUATE = ("-m", "sphere_jax.cli.evaluate")
 RUN_RECORD = "study_run.json"
+# After a Ctrl-C of the study, how long its run may take to end by itself (`_stop_child`).
+CTRL_C_GRACE_S = 60.0
 
 
 class EvalSplit(NamedTuple):
@@ -106,10 +110,34 @@ def _attempt(workdir: str, spec: RunSpec, phase: str, command: list[str], lock_f
     # is inherited, so a run orphaned by a kill of the study alone still holds it.
     # The study's own working directory: relative paths (data.root, --out) mean what they
     # would mean to train.py run by hand from there.
-    rc = subprocess.call(command, stdout=log, stderr=subprocess.STDOUT, pass_fds=(lock_fd,))
+    proc = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, pass_fds=(lock_fd,))
+    try:
+      rc = proc.wait()
+    except KeyboardInterrupt as e:
+      entry["rc"] = _stop_child(proc, e)  # wall_s stays null: an interrupted attempt
+      _write_record(workdir, record)
+      raise
   entry.update(wall_s=time.perf_counter() - start, rc=rc)
   _write_record(workdir, record)
   return rc
+
+
+def _stop_child(proc: subprocess.Popen, interrupt: KeyboardInterrupt) -> int:
+  """Lets the run end cleanly after the study was interrupted; returns its exit status.
+
+  A terminal's Ctrl-C reaches the whole process group, the run included (it exits 130 once its
+  checkpoint in flight is on disk), so the run is given a minute to end by itself before the
+  Ctrl-C is passed on (a `kill -INT` of the study alone); a SIGTERM of the study (a
+  scheduler's) is passed on at once. A second Ctrl-C while waiting reaches both again.
+  """
+  forwarded = signal.SIGTERM if isinstance(interrupt, logs.Terminated) else signal.SIGINT
+  try:
+    return proc.wait(timeout=0 if forwarded == signal.SIGTERM else CTRL_C_GRACE_S)
+  except subprocess.TimeoutExpired:
+    pass
+  if proc.poll() is None:
+    proc.send_signal(forwarded)
+  return proc.wait()
 
 
 def _tail(path: str, lines: int = 15) -> str:

@@ -27,8 +27,10 @@ import ml_collections
 import numpy as np
 
 from sphere_jax import config as config_lib
+from sphere_jax import logs
 from sphere_jax import progress as progress_lib
 from sphere_jax.data import datasets
+from sphere_jax.io import checkpoint_reading
 from sphere_jax.models import image_features
 from sphere_jax.train import checkpoint as ckpt_lib
 from sphere_jax.train import parallel, shared_ts
@@ -153,35 +155,42 @@ def train(
     end, initial=start, desc="train", unit="step", enabled=progress and is_lead
   )
   window, window_start, t0 = [], start, time.perf_counter()
-  failed = False
-  try:
-    for index in range(start, end):
-      batch = parallel.shard_batch(next(data_iter), mesh)
-      state, metrics = train_step(state, batch)
-      window.append(metrics)
-      done = index + 1
-      if done % tc.log_every == 0 or done == end:
-        _check_finite(state, checkpointer)
-        means = {k: float(np.mean([m[k] for m in jax.device_get(window)])) for k in window[0]}
-        rate = (done - window_start) / (time.perf_counter() - t0)
-        means.update(learning_rate=float(schedule(index)), steps_per_sec=rate)
-        log.write(done, means)
-        bar.set_scalars(done, {v: means[k] for k, v in BAR_SCALARS.items() if k in means})
-        window, window_start, t0 = [], done, time.perf_counter()
-        if done % tc.checkpoint_every == 0 or done == end:
-          # The final step is saved even off the save interval (orbax would skip it).
-          final = done == tc.num_steps
-          checkpointer.save(done, state, data_iter, force=final)
-      elif done % tc.checkpoint_every == 0:
-        _check_finite(state, checkpointer)
-        checkpointer.save(done, state, data_iter)
-      bar.update(1)
-  except BaseException:
-    failed = True
-    raise
-  finally:
-    bar.close()
-    _finish(checkpointer, data_iter, log, failed)
+  failed, completed = False, start
+
+  def where_it_stopped() -> str:  # an interrupt's note, once the checkpoint in flight is on disk
+    saved = checkpoint_reading.step_folders(checkpoints)
+    last = f"the last checkpoint is step {saved[-1]}" if saved else "no checkpoint was written"
+    return f"at step {completed}; {last}"
+
+  with logs.interrupt_note(where_it_stopped):
+    try:
+      for index in range(start, end):
+        batch = parallel.shard_batch(next(data_iter), mesh)
+        state, metrics = train_step(state, batch)
+        window.append(metrics)
+        done = completed = index + 1
+        if done % tc.log_every == 0 or done == end:
+          _check_finite(state, checkpointer)
+          means = {k: float(np.mean([m[k] for m in jax.device_get(window)])) for k in window[0]}
+          rate = (done - window_start) / (time.perf_counter() - t0)
+          means.update(learning_rate=float(schedule(index)), steps_per_sec=rate)
+          log.write(done, means)
+          bar.set_scalars(done, {v: means[k] for k, v in BAR_SCALARS.items() if k in means})
+          window, window_start, t0 = [], done, time.perf_counter()
+          if done % tc.checkpoint_every == 0 or done == end:
+            # The final step is saved even off the save interval (orbax would skip it).
+            final = done == tc.num_steps
+            checkpointer.save(done, state, data_iter, force=final)
+        elif done % tc.checkpoint_every == 0:
+          _check_finite(state, checkpointer)
+          checkpointer.save(done, state, data_iter)
+        bar.update(1)
+    except BaseException:
+      failed = True
+      raise
+    finally:
+      bar.close()
+      _finish(checkpointer, data_iter, log, failed)
   return state
 
 

@@ -34,6 +34,17 @@ def maybe_initialize_distributed() -> None:
     jax.distributed.initialize()
 
 
+def is_lead_by_environment() -> bool:
+  """Whether this process is process 0 of its run, read from the launcher's environment (before
+  `maybe_initialize_distributed`, which may wait for the other hosts): the one that locks and
+  writes the workdir. A single process is its own lead."""
+  for key in ("SPHERE_JAX_PROCESS_ID", "SLURM_PROCID", "OMPI_COMM_WORLD_RANK", "TPU_WORKER_ID"):
+    value = os.environ.get(key)
+    if value not in (None, ""):
+      return value.strip() == "0"
+  return True
+
+
 def make_mesh(devices=None) -> Mesh:
   """A 1-D mesh named 'data' over `devices` (default: every device of every process)."""
   devices = list(jax.devices() if devices is None else devices)
