@@ -55,18 +55,41 @@ def resolve_config_spec(spec: str) -> str:
   return os.path.join(CONFIGS_DIR, f"{name}.py") + sep + arg
 
 
+def _refuse_json_config(name: str, spec: str) -> None:
+  """A workdir's config.json handed to --config (it is JSON, not a config file's Python)."""
+  path = spec.partition(":")[0]
+  if path.endswith(".json"):
+    folder = os.path.dirname(path) or "."
+    raise ValueError(
+      f"--{name} {spec}: a workdir's config.json is not a config file; continue its run with "
+      f"--workdir {folder} --resume (its config.json is the base, --config.a.b=V changes a "
+      "field), or pass a config file (.py) or a built-in name"
+    )
+
+
 def resolve_config_names(argv: list[str], names: Sequence[str] = ("config",)) -> list[str]:
-  """argv with each `--NAME=SPEC` / `--NAME SPEC` config flag's built-in name resolved."""
+  """argv with each `--NAME=SPEC` / `--NAME SPEC` config flag's built-in name resolved.
+
+  Raises ValueError for a `.json` spec (a workdir's config.json is read with --workdir)."""
   out, i = list(argv), 0
   while i < len(out):
     for name in names:
       if out[i].startswith(f"--{name}="):
+        _refuse_json_config(name, out[i].split("=", 1)[1])
         out[i] = f"--{name}=" + resolve_config_spec(out[i].split("=", 1)[1])
       elif out[i] == f"--{name}" and i + 1 < len(out):
+        _refuse_json_config(name, out[i + 1])
         out[i + 1] = resolve_config_spec(out[i + 1])
         i += 1
     i += 1
   return out
+
+class UsageError(ValueError):
+  """A command line that asks for something impossible (`--resume` of a folder holding no run):
+  the message alone, one line, no traceback hint (`logs.run_main` reads `one_line`)."""
+
+  one_line = True
+
 
 def program_name() -> str:
   """How this tool was started, to repeat in a message: 'python train.py', 'sphere-jax train'
@@ -286,14 +309,14 @@ def run(
   """
   define = _with_overrides_flag(define, workdir_overrides)
   if argv is not None:
-    args = resolve_config_names(list(argv))
-    overrides: list[str] = []
-    if workdir_overrides and not wants_help(["python", *args]):
-      try:
+    args, overrides = list(argv), []
+    try:  # a workdir tool refuses any --config (first: its message says what to do instead)
+      if workdir_overrides and not wants_help(["python", *args]):
         args, overrides = split_workdir_overrides(args)
-      except ValueError as e:
-        print(parse_error(e), file=sys.stderr)
-        return 2
+      args = resolve_config_names(args)
+    except ValueError as e:
+      print(parse_error(e), file=sys.stderr)
+      return 2
     full = ["python", *args]
     flag_values = flags.FlagValues()
     tool_flags = _defined(flag_values, define, full)
@@ -316,14 +339,14 @@ def run(
 
   from sphere_jax import logs  # its --traceback flag joins absl's global FLAGS
 
-  sys.argv[1:] = resolve_config_names(sys.argv[1:])
   overrides = []
-  if workdir_overrides and not wants_help(sys.argv):
-    try:
+  try:
+    if workdir_overrides and not wants_help(sys.argv):
       sys.argv[1:], overrides = split_workdir_overrides(sys.argv[1:])
-    except ValueError as e:
-      print(parse_error(e), file=sys.stderr)
-      sys.exit(2)
+    sys.argv[1:] = resolve_config_names(sys.argv[1:])
+  except ValueError as e:
+    print(parse_error(e), file=sys.stderr)
+    sys.exit(2)
   tool_flags = _defined(flags.FLAGS, define, None)
   if tool_flags is None:
     sys.exit(2)

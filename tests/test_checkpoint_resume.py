@@ -416,3 +416,12 @@ def test_step_without_resume_and_a_bad_config_fail_before_any_work(tmp_path, bas
     "error: bad config: model.attention='flash': expected one of softmax|chunked|linear"
   )
   assert not os.path.exists(workdir)
+  # --resume of a folder holding no run: one line, before any data is generated (the default
+  # config's 1,300 images) or anything is written.
+  done = train_worker.run_train(base, workdir, "--resume", config=False, check=False)
+  assert done.returncode == 1
+  assert done.stderr.strip().splitlines() == [
+    f"error: --resume: {workdir}/config.json not found, so {workdir} holds no run to continue "
+    "(is --workdir right?); leave --resume out to start a new run there"
+  ]
+  assert not os.path.exists(workdir) and not os.path.exists(os.path.join(base, "data"))

@@ -64,9 +64,25 @@ def test_bad_inputs_are_one_line_errors_with_status_2(capsys, tmp_path):
     '\'num_stepz\' Did you mean "num_steps" instead of "num_stepz"?',
     ("--config", str(tmp_path / "no.py"), "--config.seed=2"): "error: config file: [Errno 2] "
     f"No such file or directory: '{tmp_path / 'no.py'}'",
+    # A workdir's config.json is JSON, not a config file: what to do instead, no traceback.
+    ("--config=workdirs/w/config.json",): "error: --config workdirs/w/config.json: a workdir's "
+    "config.json is not a config file; continue its run with --workdir workdirs/w --resume (its "
+    "config.json is the base, --config.a.b=V changes a field), or pass a config file (.py) or a "
+    "built-in name",
   }
   for argv, want in cases.items():
     assert command_line.run(USAGE, _define, _seen({}), list(argv)) == 2, argv
     captured = capsys.readouterr()
     assert captured.err.splitlines() == [f"{want} (see --help)"], argv
     assert captured.out == ""
+
+
+def test_program_name_repeats_how_the_tool_was_started(monkeypatch):
+  cli_train = os.path.join(os.path.dirname(command_line.__file__), "cli", "train.py")
+  for argv0, want in (
+    ("train.py", "python train.py"),
+    (cli_train, "python -m sphere_jax.cli.train"),
+    ("sphere-jax train", "sphere-jax train"),
+  ):
+    monkeypatch.setattr("sys.argv", [argv0])
+    assert command_line.program_name() == want

@@ -332,3 +332,31 @@ def test_any_set_of_switches_sets_exactly_its_fields(data):
   if pairs:
     want["workdir"] = f"workdirs/default-{arg}"
   assert changed == want
+
+
+def test_unknown_fields_of_a_workdir_config_are_named_warned_or_refused(tmp_path):
+  import json
+  import warnings
+
+  saved = default_config().to_dict()
+  saved["model"]["widht"] = 48  # a typo of model.width
+  saved["trian"] = {"num_steps": 5}
+  with open(tmp_path / "config.json", "w") as f:
+    json.dump(saved, f)
+  assert config_lib.files.unknown_fields(saved) == ["model.widht", "trian"]
+  with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    config = config_lib.read_config(str(tmp_path))  # evaluate, predict: a warning, kept
+  assert [str(w.message) for w in caught] == [
+    f"{tmp_path / 'config.json'}: unknown fields model.widht, trian (not in this version's "
+    "config schema): kept, but nothing reads them"
+  ]
+  assert config.model.width == default_config().model.width
+  with pytest.raises(config_lib.ConfigFileError, match=r"config\.json: unknown fields "
+                     r"model\.widht, trian: .*--resume would carry them on unread"):  # fmt: skip
+    config_lib.read_config(str(tmp_path), unknown="refuse")
+  with open(tmp_path / "config.json", "w") as f:
+    json.dump(default_config().to_dict(), f)
+  with warnings.catch_warnings():
+    warnings.simplefilter("error")  # a config.json this version wrote: no warning
+    config_lib.read_config(str(tmp_path), unknown="refuse")

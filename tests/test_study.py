@@ -251,11 +251,10 @@ def test_run_one_trains_resumes_and_skips_by_what_is_on_disk(tmp_path, monkeypat
   assert all(a["rc"] == 0 and a["wall_s"] >= 0 for a in record["attempts"])
   assert run() == ("done", [])  # metrics.json there: nothing runs
   train_call = [a for a in record["attempts"] if a["phase"] == "train"][0]["command"]
-  assert train_call[-4:] == [
+  assert train_call[-3:] == [  # a fresh workdir: no --resume (it needs a config.json)
     "--config.train.num_steps=3",
     "--config.loss.name=l2",
     "--config.seed=3",
-    "--resume",
   ]
   with open(os.path.join(workdir, "eval", "metrics.json"), "w") as f:
     f.write('{"metrics": {')  # cut short by a kill
@@ -268,6 +267,8 @@ def test_run_one_trains_resumes_and_skips_by_what_is_on_disk(tmp_path, monkeypat
   monkeypatch.setenv("FAKE_STEPS", "5")
   json.dump({"train": {"num_steps": 5}}, open(os.path.join(workdir, "config.json"), "w"))
   assert run() == ("ran", ["train.py", "evaluate.py"])  # checkpoint 3 of 5 steps: resume
+  record = json.load(open(os.path.join(workdir, execute.RUN_RECORD)))
+  assert [a for a in record["attempts"] if a["phase"] == "train"][-1]["command"][-1] == "--resume"
   os.remove(os.path.join(workdir, "eval", "metrics.json"))
   monkeypatch.setenv("FAKE_EVAL_RC", "1")
   status, calls = run()

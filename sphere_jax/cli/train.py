@@ -61,8 +61,13 @@ def resolve_config(fv: flags.FlagValues):
       f"{checkpoints} already holds checkpoints: pass --resume to continue that run, "
       "or choose another --workdir (nothing is overwritten)"
     )
-  if fv.resume and os.path.exists(os.path.join(workdir, "config.json")):
-    saved = config_lib.read_config(workdir)  # migrated and validated
+  if fv.resume and not os.path.exists(os.path.join(workdir, "config.json")):
+    raise command_line.UsageError(
+      f"--resume: {os.path.join(workdir, 'config.json')} not found, so {workdir} holds no run "
+      "to continue (is --workdir right?); leave --resume out to start a new run there"
+    )
+  if fv.resume:
+    saved = config_lib.read_config(workdir, unknown="refuse")  # migrated and validated
     file_config = config if fv["config"].present else None
     overrides = config_flags.get_override_values(fv["config"])
     changes = resume_lib.requested_changes(saved, file_config, overrides)

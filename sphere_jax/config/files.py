@@ -13,6 +13,7 @@ import importlib.util
 import inspect
 import json
 import os
+import warnings
 
 import ml_collections
 
@@ -92,17 +93,32 @@ def write_config(config: ml_collections.ConfigDict, workdir: str) -> str:
   return atomic_write.write_text(path, config.to_json_best_effort(indent=2, sort_keys=True))
 
 
-def read_config(workdir: str, overrides=()) -> ml_collections.ConfigDict:
+def unknown_fields(saved: dict, base: dict | None = None, prefix: str = "") -> list[str]:
+  """The dotted keys of a saved config that the current schema does not have (sorted)."""
+  base = schema.default_config().to_dict() if base is None else base
+  out = []
+  for key, value in saved.items():
+    path = f"{prefix}{key}"
+    if key not in base:
+      out.append(path)
+    elif isinstance(value, dict) and isinstance(base[key], dict):
+      out += unknown_fields(value, base[key], path + ".")
+  return sorted(out)
+
+
+def read_config(workdir: str, overrides=(), *, unknown: str = "warn") -> ml_collections.ConfigDict:
   """The validated config a workdir was trained with, migrated to the current schema.
 
   Fields added to the schema after the run was written read as `LEGACY_VALUES` where the
   older code built something else than today's default, else as the schema default. Its
   `extensions` are imported first; `overrides` ('a.b=V' texts, a command's `--config.a.b=V`)
-  are then laid over it, each parsed as the type of the field it replaces.
+  are then laid over it, each parsed as the type of the field it replaces. Fields the schema
+  does not know (a typo, another version's or a fork's) are named: `unknown='warn'` warns and
+  keeps them (evaluating, predicting), 'refuse' raises (a `--resume`, which would carry them on).
 
   Raises:
     FileNotFoundError: no config.json in `workdir`.
-    ConfigFileError: config.json is not a JSON object.
+    ConfigFileError: config.json is not a JSON object, or has unknown fields (`unknown='refuse'`).
     ConfigError: a saved value no run can use.
   """
   path = os.path.join(workdir, CONFIG_JSON)
@@ -115,6 +131,19 @@ def read_config(workdir: str, overrides=()) -> ml_collections.ConfigDict:
     raise ConfigFileError(f"{path} does not read as JSON: {e}") from None
   if not isinstance(saved, dict):
     raise ConfigFileError(f"{path}: expected a JSON object, found {type(saved).__name__}")
+  strange = unknown_fields(saved)
+  if strange and unknown == "refuse":
+    raise ConfigFileError(
+      f"{path}: unknown fields {', '.join(strange)}: not in this version's config schema (a "
+      "typo, or another version's or a fork's field?); --resume would carry them on unread: "
+      "remove them from config.json, or train afresh in another --workdir"
+    )
+  if strange:
+    warnings.warn(
+      f"{path}: unknown fields {', '.join(strange)} (not in this version's config schema): "
+      "kept, but nothing reads them",
+      stacklevel=2,
+    )
   config = migrate(saved)
   extensions.import_extensions(config, where=path)
   pairs = []

@@ -6,8 +6,9 @@ not corrupt the study process or the other runs. The state of a run lives in its
   eval/metrics.json readable          done: never trained or evaluated again (unless the
                                       study's own evaluation attempt was cut short)
   checkpoints/<num_steps>/ present    trained: evaluate only
-  anything else                       train with --resume (train.py resumes from the latest
+  config.json present                 train with --resume (train.py resumes from the latest
                                       checkpoint, or starts afresh when there is none)
+  anything else                       train
 
 `<workdir>/study_run.json` records every attempt (phase, command, start time, wall seconds,
 exit code); an attempt killed with the study keeps wall_s null, so the record says that the
@@ -165,7 +166,9 @@ def run_one(
     return RunResult(spec.name, "done", "metrics.json present")
   flags = [o.flag() for o in (*sets, *spec.overrides)] + [f"--config.seed={spec.seed}"]
   if not _trained(workdir):
-    command = [python, *TRAIN, "--config", base, "--workdir", workdir, *flags, "--resume"]
+    command = [python, *TRAIN, "--config", base, "--workdir", workdir, *flags]
+    if os.path.isfile(os.path.join(workdir, "config.json")):  # a run to continue
+      command.append("--resume")
     rc = _attempt(workdir, spec, "train", command, lock_fd, "study_train.log")
     if rc != 0 or not _trained(workdir):
       tail = _tail(os.path.join(workdir, "study_train.log"))
