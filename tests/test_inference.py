@@ -177,8 +177,20 @@ def test_predict_millimetre_and_non_finite_depth(base, monkeypatch):
   metres = predictor.predict(rgb, depth, **args)
   # Raw uint16 millimetres: refused, or scaled by depth_scale to the same poses.
   millimetres = np.round(depth * 1000).astype(np.uint16)
-  with pytest.raises(ValueError, match="depth looks like millimetres.*depth_scale=0.001"):
+  with pytest.raises(ValueError, match=r"depth \* depth_scale \(1\): the masked objects lie "
+                     r"6\d\d m away \(median\), farther than 10\.0 m: is depth_scale"):
     predictor.predict(rgb, millimetres, **args)
+  # Other wrong units: metres read as millimetres, millimetres at 1e-4 m (objects at 6 cm) or
+  # 0.02 m per unit (at 13 m), a -z depth. Each is refused naming depth_scale, none posed (a
+  # unit error that keeps the objects within 0.1..10 m cannot be told by plausibility).
+  for stored, scale, why in (
+    (depth, 0.001, r"0\.000\d+ m away \(median\), nearer than 0\.1 m"),
+    (millimetres, 1e-4, r"0\.06\d+ m away \(median\), nearer than 0\.1 m"),
+    (millimetres, 0.02, r"12\.\d m away \(median\), farther than 10\.0 m"),
+    (-depth, 1.0, r"negative \(the objects would be behind the camera"),
+  ):
+    with pytest.raises(ValueError, match=rf"depth_scale \({scale:g}\): .*{why}.*is depth_scale"):
+      predictor.predict(rgb, stored, depth_scale=scale, **args)
   scaled = predictor.predict(rgb, millimetres, depth_scale=0.001, **args)
   for a, b in zip(metres, scaled):
     np.testing.assert_allclose(a.translation, b.translation, rtol=1e-5)
@@ -221,7 +233,7 @@ def test_evaluate_workdir_writes_results_report_and_overlays(base, tmp_path):
   import sys
 
   sys.path.insert(0, train_worker.REPO_ROOT)
-  import evaluate
+  from sphere_jax.cli import evaluate
 
   workdir = train_worker.trained_workdir(base)
   out = str(tmp_path / "eval")

@@ -9,6 +9,7 @@ The fixture itself is tests/nocs_fixture.py.
 
 import os
 import pickle
+import re
 import shutil
 
 import cv2
@@ -274,6 +275,30 @@ def test_load_depth_decodes_three_channels(tmp_path):
   np.testing.assert_allclose(
     images.load_depth(str(tmp_path / "d.png")), [[0, 1e-3, 0.255], [0.256, 4.0, 0]], rtol=1e-6
   )
+
+
+def test_a_colour_image_is_never_read_as_encoded_depth(tmp_path):
+  photo = np.random.default_rng(0).integers(0, 256, (4, 5, 4), np.uint8)  # an RGBA photo
+  write_png(str(tmp_path / "photo.png"), photo)
+  with pytest.raises(ValueError, match=r"photo\.png is a 4-channel 8-bit image whose G channel "
+                     r"reaches \d+: a colour image, not depth"):  # fmt: skip
+    images.load_depth(str(tmp_path / "photo.png"))
+
+
+@pytest.mark.parametrize("unit_mm, word", [(10, "nearer"), (0.01, "farther")])
+def test_depth_in_another_unit_stops_the_readers_naming_the_file(broken, unit_mm, word):
+  """A REAL depth PNG in centimetres (objects at 7 cm) or hundredths of a millimetre (70 m):
+  the train and test readers name the file instead of posing nonsense."""
+  for entry, read in (
+    ("train/scene_1/0000", lambda: nocs.NocsTrainSource(broken, "real")[0]),
+    ("test/scene_1/0000", lambda: nocs.NocsTestSource(broken, "REAL275", masks="gt")[0]),
+  ):
+    path = os.path.join(broken, "real", entry + "_depth.png")
+    mm = cv2.imread(path, cv2.IMREAD_UNCHANGED).astype(np.float64)
+    write_png(path, np.clip(mm / unit_mm, 0, 65535).astype(np.uint16))
+    with pytest.raises(ValueError, match=rf"{re.escape(path)}: the masked objects lie .* m away "
+                       rf"\(median\), {word} than .*: the readers take uint16 millimetre depth"):
+      read()
 
 
 @pytest.mark.skipif(bool(GENERATOR_MISSING), reason=GENERATOR_MISSING)

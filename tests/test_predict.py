@@ -230,23 +230,40 @@ def test_a_bad_image_stops_the_run_naming_it_and_leaves_no_partial_files(tmp_pat
   ]
 
 
-def test_millimetres_read_as_metres_are_named_with_the_flag(tmp_path):
+@pytest.mark.parametrize(
+  "depth_file, scale, message",
+  [
+    (None, 1.0, r"--depth_scale 1: the masked objects lie 800 m away \(median\), farther"),
+    ("metres.npy", 0.001, r"--depth_scale 0\.001: the masked objects lie 0\.0008 m away"),
+    ("photo.png", 0.001, r"photo\.png is a 3-channel 8-bit image whose G channel reaches 200: a "
+     r"colour image, not depth"),
+  ],
+)  # fmt: skip
+def test_depth_in_the_wrong_unit_or_a_photo_is_named_with_the_flag(
+  tmp_path, depth_file, scale, message
+):
+  """Millimetres read as metres, metres read as millimetres, a colour photo as depth: each
+  stops the run naming --depth (and --depth_scale), before any pose is written."""
   folder = tmp_path / "val"
   _nocs_image(folder, "0000")
-  files = inputs.list_images(str(folder), str(folder), str(folder))
-  with pytest.raises(
-    ValueError,
-    match=r"--depth .*0000_depth.png with --depth_scale 1.0 puts .*"
-    r"800 m away.*--depth_scale 0.001 reads millimetres",
-  ):
+  depth = str(folder / "0000_depth.png")
+  if depth_file == "metres.npy":
+    depth = str(tmp_path / depth_file)
+    np.save(depth, np.full((H, W), 0.8, np.float32))
+  elif depth_file == "photo.png":
+    depth = _png(tmp_path / depth_file, np.full((H, W, 3), 200, np.uint8))
+  files = inputs.list_images(str(folder / "0000_color.png"), depth, str(folder / "0000_mask.png"))
+  with pytest.raises(ValueError, match=r"--depth .*" + message) as e:
     run.predict_images(
       KnownPoses(),
       files,
       str(tmp_path / "out"),
       intrinsics=inputs.Intrinsics("camera"),
-      depth_scale=1.0,
+      depth_scale=scale,
       show_progress=False,
     )
+  if depth_file != "photo.png":
+    assert "pass the metres per depth unit as --depth_scale" in str(e.value)
   assert not os.path.exists(tmp_path / "out")
 
 

@@ -12,7 +12,8 @@ weights alone, no optimizer), which training's rotation-only mode shares.
 
 from sphere_jax.inference.predictor import (
   INPUT_NAMES,
-  MAX_MEDIAN_DEPTH,
+  MAX_OBJECT_DEPTH,
+  MIN_OBJECT_DEPTH,
   ExportedPredictor,
   ImagePoser,
   PosePrediction,
@@ -27,7 +28,8 @@ from sphere_jax.inference.predictor import (
 
 __all__ = [
   "INPUT_NAMES",
-  "MAX_MEDIAN_DEPTH",
+  "MAX_OBJECT_DEPTH",
+  "MIN_OBJECT_DEPTH",
   "ExportedPredictor",
   "ImagePoser",
   "PosePrediction",

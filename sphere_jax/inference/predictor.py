@@ -26,7 +26,7 @@ import ml_collections
 import numpy as np
 
 from sphere_jax import config as config_lib
-from sphere_jax.data import eval_sampling
+from sphere_jax.data import depth_units, eval_sampling
 from sphere_jax.data import sample as sample_lib
 from sphere_jax.data.types import Batch, InstanceRecord, Sample
 from sphere_jax.models.pose_estimation import PosePrediction, infer
@@ -107,8 +107,9 @@ class ImagePoser:
         mask[None]).
       class_ids: (K,) 0-based class indices, in 0..num_classes - 1.
       symmetric: optional (K,) bool.
-      depth_scale: metres per depth unit: 0.001 for raw uint16 millimetre PNGs. A masked depth
-        whose median is above MAX_MEDIAN_DEPTH metres is refused as unscaled millimetres.
+      depth_scale: metres per depth unit: 0.001 for raw uint16 millimetre PNGs. Masked objects
+        whose median depth is outside MIN_OBJECT_DEPTH..MAX_OBJECT_DEPTH (0.1..10 m), or mostly
+        negative (behind the camera), are refused: a wrong depth_scale.
       bboxes: optional (K, 4) int boxes y1, x1, y2, x2 (exclusive ends), as detection files
         store them; they place each crop window (default: the mask's bounding box). Pass the
         detection file's boxes to get exactly `evaluate.py`'s poses.
@@ -312,9 +313,10 @@ def load_exported(path: str, *, seed: int | None = None) -> ExportedPredictor:
   return ExportedPredictor(path, seed=seed)
 
 
-# A masked depth whose median is above this many metres is not metric: raw uint16 millimetres
-# (an object at 0.5 m reads 500). NOCS, REAL275 and HouseCat6D objects lie within ~0.3-5 m.
-MAX_MEDIAN_DEPTH = 20.0
+# Masked objects whose median depth (metres) is outside these bounds are refused: a wrong
+# depth_scale (raw millimetres read as metres lie at ~500 m, metres read as millimetres at ~1 mm).
+MIN_OBJECT_DEPTH = depth_units.MIN_OBJECT_DEPTH
+MAX_OBJECT_DEPTH = depth_units.MAX_OBJECT_DEPTH
 
 
 def check_image_inputs(
@@ -338,15 +340,18 @@ def check_image_inputs(
     )
   if not (np.isfinite(depth_scale) and depth_scale > 0):
     raise ValueError(f"depth_scale must be a positive number, got {depth_scale}")
+  if depth.dtype.kind not in "iuf":
+    raise ValueError(f"depth must be numbers, got dtype {depth.dtype}")
   with np.errstate(invalid="ignore", over="ignore"):
     depth = depth.astype(np.float32) * np.float32(depth_scale)
-    depth = np.where(np.isfinite(depth) & (depth > 0), depth, np.float32(0))  # invalid -> 0
-  measured = depth[np.any(masks, axis=0) & (depth > 0)]
-  if measured.size and np.median(measured) > MAX_MEDIAN_DEPTH:
+  problem = depth_units.object_depth_problem(depth, np.any(masks, axis=0))
+  if problem:
     raise ValueError(
-      f"depth looks like millimetres: its median under the masks is {np.median(measured):.0f} m "
-      f"(> {MAX_MEDIAN_DEPTH:.0f} m); divide it by 1000 or pass depth_scale=0.001"
+      f"depth * depth_scale ({depth_scale:g}): {problem}: is depth_scale the metres per depth "
+      "unit? (0.001 for millimetres, 1.0 for metres)"
     )
+  with np.errstate(invalid="ignore"):
+    depth = np.where(np.isfinite(depth) & (depth > 0), depth, np.float32(0))  # invalid -> 0
   k = np.asarray(intrinsics, np.float64)
   if k.shape != (4,) or not np.all(np.isfinite(k)) or k[0] <= 0 or k[1] <= 0:
     raise ValueError(

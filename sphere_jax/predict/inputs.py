@@ -183,10 +183,19 @@ def load_depth(path: str, depth_scale: float) -> np.ndarray:
   """(H, W) float32 metres, 0 where there is no measurement (0, negative, NaN, inf).
 
   `path`: a single-channel uint16 PNG, a NOCS 3-channel encoded depth PNG (CAMERA's
-  G * 256 + R, background 32001: decoded as `images.load_depth` does), or a 2-D `.npy`;
-  `depth_scale` metres per stored unit. The division by the units per metre repeats the
-  dataset readers' `mm / 1000.0` in float32, so a PNG gives evaluate's metres bit for bit.
+  G * 256 + R, background 32001: decoded as `images.load_depth` does; a colour image is
+  refused), or a 2-D `.npy`; `depth_scale` metres per stored unit. The division by the units
+  per metre repeats the dataset readers' `mm / 1000.0` in float32, so a PNG gives evaluate's
+  metres bit for bit.
   """
+  metres = load_depth_as_stored(path, depth_scale)
+  with np.errstate(invalid="ignore"):
+    return np.where(np.isfinite(metres) & (metres > 0), metres, np.float32(0))
+
+
+def load_depth_as_stored(path: str, depth_scale: float) -> np.ndarray:
+  """`load_depth` before invalid values become 0 (negative and non-finite ones kept: a -z depth
+  is told apart from holes by `depth_units.object_depth_problem`)."""
   check_depth_scale(depth_scale)
   if path.endswith(".npy"):
     try:
@@ -200,16 +209,17 @@ def load_depth(path: str, depth_scale: float) -> np.ndarray:
     if raw is None:
       raise ValueError(f"--depth {path}: cannot read it (missing, corrupt or not an image)")
     if raw.ndim == 3 and raw.shape[2] in (3, 4) and raw.dtype == np.uint8:
-      encoded = raw[:, :, 1].astype(np.int32) * 256 + raw[:, :, 2]
-      raw = np.where(encoded == images.ENCODED_DEPTH_BACKGROUND, 0, encoded)
+      try:
+        raw = images.decode_encoded_depth(raw, path)
+      except ValueError as e:
+        raise ValueError(f"--depth {e}") from None
     elif not (raw.ndim == 2 and raw.dtype == np.uint16):
       raise ValueError(
         f"--depth {path}: dtype {raw.dtype}, shape {raw.shape}; want a uint16 (H, W) PNG, a NOCS "
         "3-channel encoded depth PNG, or a .npy"
       )
   with np.errstate(invalid="ignore", over="ignore"):
-    metres = raw.astype(np.float32) / np.float32(1.0 / depth_scale)
-    return np.where(np.isfinite(metres) & (metres > 0), metres, np.float32(0))
+    return raw.astype(np.float32) / np.float32(1.0 / depth_scale)
 
 
 def check_depth_scale(depth_scale: float) -> None:

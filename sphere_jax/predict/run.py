@@ -12,8 +12,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from sphere_jax import inference, progress
-from sphere_jax.data import datasets
+from sphere_jax import progress
+from sphere_jax.data import datasets, depth_units
 from sphere_jax.data.formats import images
 from sphere_jax.predict import inputs, masks, outputs
 
@@ -46,14 +46,14 @@ def fills_test_depth(model) -> bool:
   return datasets.fills_test_holes(cfg.data)
 
 
-def _check_metres(depth: np.ndarray, masks: np.ndarray, depth_scale: float, path: str) -> None:
-  """The Predictor's millimetre test (`inference.MAX_MEDIAN_DEPTH`), named for this CLI."""
-  measured = depth[np.any(masks, axis=0) & (depth > 0)] if len(masks) else depth[:0]
-  if measured.size and np.median(measured) > inference.MAX_MEDIAN_DEPTH:
+def _check_depth_unit(depth: np.ndarray, masks: np.ndarray, depth_scale: float, path: str):
+  """The plausibility check of the depth unit (`data/depth_units.py`), named for this CLI."""
+  problem = depth_units.object_depth_problem(depth, np.any(masks, axis=0) if len(masks) else
+                                             np.zeros(depth.shape, bool))  # fmt: skip
+  if problem:
     raise ValueError(
-      f"--depth {path} with --depth_scale {depth_scale} puts the masked objects "
-      f"{np.median(measured):.0f} m away (median; > {inference.MAX_MEDIAN_DEPTH:.0f} m): is the "
-      "depth in millimetres? --depth_scale 0.001 reads millimetres"
+      f"--depth {path} with --depth_scale {depth_scale:g}: {problem}: pass the metres per depth "
+      f"unit as --depth_scale (0.001: millimetres, the default; 1: metres; 0.0001: 0.1 mm)"
     )
 
 
@@ -79,7 +79,7 @@ def predict_images(
   posed = skipped = 0
   for image in progress.track(files, desc="predict", unit="image", enabled=show_progress):
     rgb = inputs.load_rgb(image.rgb)
-    depth = inputs.load_depth(image.depth, depth_scale)
+    depth = inputs.load_depth_as_stored(image.depth, depth_scale)
     images.check_size(image.depth, depth, rgb.shape[:2], image.rgb)
     k = intrinsics.for_image(image.rgb)
     found = masks.read_instances(
@@ -90,7 +90,9 @@ def predict_images(
       meta=image.meta,
       rgb_path=image.rgb,
     )
-    _check_metres(depth, found.masks, depth_scale, image.depth)
+    _check_depth_unit(depth, found.masks, depth_scale, image.depth)
+    with np.errstate(invalid="ignore"):
+      depth = np.where(np.isfinite(depth) & (depth > 0), depth, np.float32(0))
     if fill:
       depth = images.fill_missing(depth)
     poses = []

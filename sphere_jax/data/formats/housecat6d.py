@@ -144,6 +144,7 @@ class HouseCat6DTrainSource(TableSource):
     )
     if mask is None:
       return None
+    images.check_object_depth(frame.depth, mask, depth_path)
     return self._table.record(
       index,
       source=color_path,
@@ -192,6 +193,7 @@ class HouseCat6DTestSource:
     masks = frame.instance_ids[None] == label.instance_ids[:, None, None]
     class_ids = label.class_ids - 1
     valid = valid_detections(masks, class_ids, frame.depth, len(CATEGORIES))
+    images.check_object_depth(frame.depth, masks[valid].any(0), depth_path)
     for j in np.flatnonzero(~valid):
       self.skips.add("detection without enough depth pixels", f"{mask_path} (instance {j})")
     n = len(class_ids)

@@ -14,6 +14,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
+from sphere_jax.data.depth_units import object_depth_problem
 from sphere_jax.data.skips import SkipLog
 
 # 3-channel NOCS depth PNGs encode depth = G * 256 + R (OpenCV channels 1 and 2) and mark
@@ -21,6 +22,9 @@ from sphere_jax.data.skips import SkipLog
 ENCODED_DEPTH_BACKGROUND = 32001
 # The NOCS and HouseCat6D masks store this id where there is no object.
 MASK_BACKGROUND = 255
+# The largest G channel of a NOCS-encoded depth PNG (G * 256 + R millimetres, at most the
+# background code 32001): a file with larger G values is a colour image, not encoded depth.
+_MAX_ENCODED_G = ENCODED_DEPTH_BACKGROUND // 256
 
 
 def _imread(path: str, flags: int) -> np.ndarray:
@@ -47,9 +51,7 @@ def load_depth(path: str) -> np.ndarray:
   """
   raw = _imread(path, cv2.IMREAD_UNCHANGED)
   if raw.ndim == 3 and raw.shape[2] in (3, 4) and raw.dtype == np.uint8:
-    # int32 first: uint8 * 256 would overflow under NumPy 2's casting rules.
-    mm = raw[:, :, 1].astype(np.int32) * 256 + raw[:, :, 2]
-    mm[mm == ENCODED_DEPTH_BACKGROUND] = 0
+    mm = decode_encoded_depth(raw, path)
   elif raw.ndim == 2 and raw.dtype == np.uint16:
     mm = raw
   else:
@@ -58,6 +60,36 @@ def load_depth(path: str) -> np.ndarray:
       "(H, W) millimetres or 3-channel uint8 encoded depth"
     )
   return mm.astype(np.float32) / 1000.0
+
+
+def decode_encoded_depth(raw: np.ndarray, path: str) -> np.ndarray:
+  """(H, W) int32 millimetres of a NOCS 3-channel encoded depth PNG (0 where 32001).
+
+  A colour image is never read as depth: encoded depth keeps G <= 125 (G * 256 + R <= 32001),
+  which an ordinary photo breaks; such a file is refused naming it.
+  """
+  largest = int(raw[:, :, 1].max(initial=0))
+  if largest > _MAX_ENCODED_G:
+    raise ValueError(
+      f"{path} is a {raw.shape[2]}-channel 8-bit image whose G channel reaches {largest}: a "
+      f"colour image, not depth (NOCS-encoded depth stores G * 256 + R <= "
+      f"{ENCODED_DEPTH_BACKGROUND} mm, so G <= {_MAX_ENCODED_G}); give the uint16 depth PNG"
+    )
+  # int32 first: uint8 * 256 would overflow under NumPy 2's casting rules.
+  mm = raw[:, :, 1].astype(np.int32) * 256 + raw[:, :, 2]
+  mm[mm == ENCODED_DEPTH_BACKGROUND] = 0
+  return mm
+
+
+def check_object_depth(depth: np.ndarray, mask: np.ndarray, depth_path: str) -> None:
+  """A dataset reader's depth check: ValueError naming the depth file when
+  `object_depth_problem` finds one (the readers read millimetre PNGs)."""
+  problem = object_depth_problem(depth, mask)  # bounds: data/depth_units.py
+  if problem:
+    raise ValueError(
+      f"{depth_path}: {problem}: the readers take uint16 millimetre depth PNGs; is this file "
+      "in another unit?"
+    )
 
 
 def load_mask(path: str) -> np.ndarray:

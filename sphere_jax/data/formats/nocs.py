@@ -150,6 +150,7 @@ class NocsTrainSource(TableSource):
     )
     if mask is None:
       return None
+    images.check_object_depth(frame.depth, mask, self.depth_path(index))
     return self._table.record(
       index,
       source=prefix,
@@ -312,6 +313,7 @@ class NocsTestSource:
       scores = labels.field(data, "pred_scores", path, np.float32, (k,))
       labels.check_finite(path, pred_scores=scores)
     valid = valid_detections(det_masks, class_ids, frame.depth, len(CATEGORIES))
+    images.check_object_depth(frame.depth, det_masks[valid].any(0), self.depth_path(image_path))
     for j in np.flatnonzero(~valid & ~unmatched):
       self.skips.add("detection without enough depth pixels", f"{path} (detection {j})")
     return TestImage(
