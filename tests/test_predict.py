@@ -108,8 +108,16 @@ def test_a_run_writes_poses_json_result_pickle_and_overlay(tmp_path):
   assert sorted(os.listdir(tmp_path / "out")) == [
     "0000_overlay.png",
     "0000_poses.json",
+    "manifest.json",
     "results_0000.pkl",
   ]
+  manifest = json.load(open(tmp_path / "out" / "manifest.json"))
+  assert manifest["complete"] and manifest["files"] == ["results_0000.pkl"]
+  # A second run of the same image names into this --out: refused unless --overwrite.
+  with pytest.raises(ValueError, match=r"--out .*out already holds 3 output files of these image "
+                     r"names \(first: .*0000_poses\.json\).*pass --overwrite"):  # fmt: skip
+    run.check_no_overwrite(files, str(tmp_path / "out"), overwrite=False)
+  run.check_no_overwrite(files, str(tmp_path / "out"), overwrite=True)
 
   with open(tmp_path / "out" / "0000_poses.json") as f:
     doc = json.load(f)
@@ -141,11 +149,18 @@ def test_a_run_writes_poses_json_result_pickle_and_overlay(tmp_path):
   assert np.any(np.all(overlay == (255, 0, 0), axis=-1))  # a red predicted box
 
 
-def test_a_non_finite_pose_is_reported_not_written(tmp_path):
+@pytest.mark.parametrize("fault", ["nan_translation", "negative_size"])
+def test_an_impossible_pose_is_flagged_and_counted(tmp_path, fault):
+  """A NaN translation (degenerate weights): listed under "skipped" with its values, kept out of
+  the result pickle. A box side <= 0 (an undertrained model): posed as evaluate.py poses it,
+  flagged "impossible" in the poses file. Both counted in the summary."""
+
   class Degenerate(KnownPoses):
     def predict(self, *args, **kwargs):
       out = super().predict(*args, **kwargs)
-      return [p._replace(translation=p.translation * np.nan) if p else p for p in out]
+      if fault == "nan_translation":
+        return [p._replace(translation=p.translation * np.nan) if p else p for p in out]
+      return [p._replace(size=p.size * [1, -1, 1]) if p else p for p in out]
 
   folder = tmp_path / "val"
   _nocs_image(folder, "0000")
@@ -157,16 +172,24 @@ def test_a_non_finite_pose_is_reported_not_written(tmp_path):
     intrinsics=inputs.Intrinsics("camera"),
     show_progress=False,
   )
-  assert (summary.instances, summary.skipped) == (0, 2)
   with open(tmp_path / "out" / "0000_poses.json") as f:
     doc = json.load(f)  # valid JSON: no NaN written
-  assert doc["instances"] == []
-  assert [s["reason"] for s in doc["skipped"]] == [
-    outputs.NOT_FINITE_REASON,
-    outputs.NO_POSE_REASON,
-  ]
   (result,) = results_io.load_results(str(tmp_path / "out"))
-  assert result["pred_RTs"].shape == (0, 4, 4)
+  if fault == "nan_translation":
+    assert (summary.instances, summary.skipped, summary.impossible) == (0, 1, 1)
+    assert doc["instances"] == []
+    assert [s["reason"] for s in doc["skipped"]] == [
+      outputs.NOT_FINITE_REASON,
+      outputs.NO_POSE_REASON,
+    ]
+    assert doc["skipped"][0]["translation"] == ["nan", "nan", "nan"]
+    assert result["pred_RTs"].shape == (0, 4, 4)
+  else:
+    assert (summary.instances, summary.skipped, summary.impossible) == (1, 1, 1)
+    (posed,) = doc["instances"]
+    assert posed["impossible"] == outputs.NOT_POSITIVE_REASON
+    np.testing.assert_allclose(posed["size"], [0.1, -0.2, 0.05], rtol=1e-6)
+    assert result["pred_RTs"].shape == (1, 4, 4)
 
 
 def test_results_pickle_input_keeps_scores_and_ground_truth(tmp_path):
@@ -222,12 +245,15 @@ def test_a_bad_image_stops_the_run_naming_it_and_leaves_no_partial_files(tmp_pat
       intrinsics=inputs.Intrinsics("camera"),
       show_progress=False,
     )
-  # The first image's files are whole; nothing of the second, no temporary files.
+  # The first image's files are whole; nothing of the second, no temporary files; the
+  # manifest says the run did not finish, so `evaluate.py --results` refuses the folder.
   assert sorted(os.listdir(tmp_path / "out")) == [
     "0000_overlay.png",
     "0000_poses.json",
+    "manifest.json",
     "results_0000.pkl",
   ]
+  assert json.load(open(tmp_path / "out" / "manifest.json"))["complete"] is False
 
 
 @pytest.mark.parametrize(

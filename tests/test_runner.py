@@ -28,6 +28,7 @@ class StubPredictor:
     self.config, self.seed, self.batch_size = config, 0, 4
     self.num_points, self.crop_size = config.data.num_points, config.model.crop_size
     self.calls = []
+    self.anchors = np.asarray(build.grid(config.model).anchors)
 
   def predict_samples(self, samples):
     self.calls.append(len(samples))
@@ -106,3 +107,34 @@ def test_housecat6d_protocol_uses_gt_masks():
   config.data.test_masks = "mrcnn"
   with pytest.raises(ValueError, match="HouseCat6D is evaluated on its GT instance masks"):
     datasets.test_source(config)
+
+
+def test_the_output_folder_is_this_runs_alone_and_its_manifest_says_so(root, tmp_path):
+  """Stale pickles of an earlier run are removed; manifest.json lists what was written, and an
+  interrupted run's manifest says it did not finish (eval/manifest.py)."""
+  from sphere_jax.eval import manifest
+
+  out = tmp_path / "results"
+  os.makedirs(out / "scene_9")
+  for stale in ("results_old_0001.pkl", "scene_9/0005.pkl"):
+    (out / stale).write_bytes(pickle.dumps({"stale": True}))
+  stats, _ = _run(_real275(root), str(out))
+  assert stats.removed == 2
+  assert manifest.result_files(str(out)) == ["results_test_scene_1_0000.pkl"]
+  check = manifest.check_folder(str(out))
+  assert check.problems == [] and check.manifest["files"] == ["results_test_scene_1_0000.pkl"]
+  assert check.manifest["complete"] and check.manifest["writer"] == "evaluate.py"
+
+  class Interrupted:
+    masks = "mrcnn"
+
+    def __len__(self):
+      return 3
+
+    def __getitem__(self, i):
+      raise KeyboardInterrupt
+
+  with pytest.raises(KeyboardInterrupt):
+    runner.write_results(StubPredictor(_real275(root)), Interrupted(), str(out), progress=False)
+  (problem,) = manifest.check_folder(str(out)).problems
+  assert problem.startswith("the evaluate.py run that writes it did not finish: 0 of the 3 ")

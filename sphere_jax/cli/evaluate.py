@@ -42,6 +42,33 @@ def define_flags(fv: flags.FlagValues, argv: list[str] | None = None) -> None:
   flags.DEFINE_integer("max_images", None, "evaluate only the first N test images",
                        flag_values=fv)  # fmt: skip
   flags.DEFINE_integer("overlays", 4, "pose overlay images to draw", flag_values=fv)
+  flags.DEFINE_bool(
+    "ignore_manifest", False, "with --results: score the folder even where its manifest.json "
+    "says it is incomplete or mixed", flag_values=fv,
+  )  # fmt: skip
+
+
+def check_results_folder(results_dir: str, ignore_manifest: bool) -> None:
+  """`--results`: the folder against its manifest.json (eval/manifest.py). Incomplete or mixed:
+  refused, or a warning with --ignore_manifest; no manifest (another method's): a warning."""
+  import warnings
+
+  from sphere_jax.eval import manifest
+
+  check = manifest.check_folder(results_dir)
+  if check.manifest is None:
+    warnings.warn(
+      f"{results_dir} has no {manifest.MANIFEST}: whether it holds every image of its test set "
+      "cannot be checked (evaluate.py and predict.py write one)",
+      stacklevel=2,
+    )
+  elif check.problems and ignore_manifest:
+    warnings.warn(f"{results_dir}: {'; '.join(check.problems)}; scored as it is", stacklevel=2)
+  elif check.problems:
+    raise ValueError(
+      f"{results_dir}: {'; '.join(check.problems)}; rerun what wrote it, or pass "
+      "--ignore_manifest to score the folder as it is"
+    )
 
 
 def score_results(results_dir: str, dataset: str, out_dir: str, name: str = "ours"):
@@ -74,10 +101,19 @@ def evaluate_workdir(workdir: str, config, out_dir: str, step, max_images, overl
     gt_masks=config.data.test_masks == "gt",
   )
   seconds = time.perf_counter() - start
+  if stats.removed:
+    print(
+      f"note: removed {stats.removed} result pickles of an earlier evaluation from {results_dir}"
+    )
   print(
     f"predicted {stats.instances} instances in {stats.images} images "
     f"({stats.skipped} detections skipped) in {seconds:.1f} s "
     f"({stats.instances / max(seconds, 1e-9):.1f} instances/s incl. data loading)"
+    + (
+      f"; {stats.impossible} predictions have a box side <= 0 (an undertrained model?)"
+      if stats.impossible
+      else ""
+    )
   )
   protocol = "housecat6d" if config.data.name == "housecat6d" else "nocs"
   metrics = results_io.evaluate_folder(results_dir, dataset=protocol)
@@ -116,10 +152,13 @@ def evaluate_from_flags(fv: flags.FlagValues) -> int:
 
   if fv.out and fv.out.endswith(".json"):  # --out is a folder for every command
     raise ValueError(f"--out={fv.out}: a folder, not a file (metrics.json goes under it)")
+  if fv.ignore_manifest and not fv.results:
+    raise ValueError("--ignore_manifest is for --results folders")
   if fv.results:
     if fv[command_line.OVERRIDES_FLAG].value:
       raise ValueError("--config.a.b=V overrides a workdir's config: --results takes none")
     out_dir = fv.out or fv.results
+    check_results_folder(fv.results, fv.ignore_manifest)
     _, files = score_results(fv.results, fv.dataset, out_dir)
     print(f"metrics written to {files.metrics_json}")
     return 0

@@ -8,7 +8,9 @@
       --classes mug,bowl --intrinsics 600,600,320,240 --out predictions
 
 Writes per image <stem>_poses.json, results_<stem>.pkl (NOCS format) and <stem>_overlay.png
-under --out. With --workdir, `--config.a.b=V` overrides a field of the workdir's config.json.
+under --out, and lists the result pickles in its manifest.json; outputs of the same image names
+already there (an earlier scene's 0000.png) are refused unless --overwrite. With --workdir,
+`--config.a.b=V` overrides a field of the workdir's config.json.
 """
 
 from absl import flags
@@ -64,8 +66,12 @@ def define_flags(fv: flags.FlagValues, argv: list[str] | None = None) -> None:
   )
   flags.DEFINE_string(
     "out", None, "output folder (created): per image <stem>_poses.json, results_<stem>.pkl "
-    "(NOCS result format), <stem>_overlay.png", flag_values=fv,
+    "(NOCS result format), <stem>_overlay.png; manifest.json", flag_values=fv,
   )  # fmt: skip
+  flags.DEFINE_bool(
+    "overwrite", False, "replace outputs of the same image names already in --out",
+    flag_values=fv,
+  )
 
 
 def predict_from_flags(fv: flags.FlagValues) -> int:
@@ -89,6 +95,7 @@ def predict_from_flags(fv: flags.FlagValues) -> int:
   intrinsics = inputs.Intrinsics(fv.intrinsics)
   inputs.check_depth_scale(fv.depth_scale)
   files = inputs.list_images(fv.rgb, fv.depth, fv.masks, fv.meta)
+  run.check_no_overwrite(files, fv.out, fv.overwrite)
   if fv.classes and any(inputs.mask_kind(f.masks) == "pickle" for f in files):
     raise ValueError("--classes: a results pickle carries its own pred_class_ids; leave it out")
   model = _load_model(fv)
@@ -101,10 +108,12 @@ def predict_from_flags(fv: flags.FlagValues) -> int:
     classes=classes,
     depth_scale=fv.depth_scale,
     fill_depth=fv.fill_depth,
+    overwrite=fv.overwrite,
   )
   print(
     f"posed {summary.instances} instances in {summary.images} images "
-    f"({summary.skipped} masks without enough depth); written to {summary.out_dir}"
+    f"({summary.skipped} masks without enough depth; {summary.impossible} impossible poses, not "
+    f"finite or with a box side <= 0, flagged in the poses files); written to {summary.out_dir}"
   )
   return 0
 

@@ -20,9 +20,11 @@ from typing import NamedTuple
 
 import numpy as np
 
+from sphere_jax import logs
 from sphere_jax import progress as progress_lib
 from sphere_jax.data import eval_sampling
 from sphere_jax.data.formats import detections
+from sphere_jax.eval import manifest as manifest_lib
 from sphere_jax.geometry import rotations as geometry_rotations
 from sphere_jax.inference import Predictor, pose_matrices
 from sphere_jax.io import atomic_write
@@ -38,6 +40,8 @@ class RunStats(NamedTuple):
   pred_nocs: np.ndarray | None
   gt_nocs: np.ndarray | None
   masks: str  # 'gt' | 'mrcnn': which detections were estimated (the source's)
+  removed: int = 0  # result pickles of an earlier run removed from out_dir first
+  impossible: int = 0  # predictions with a box side <= 0 (an undertrained model), written as is
 
 
 def _write_pickle(path: str, result: dict) -> None:
@@ -71,6 +75,10 @@ def write_results(
 ) -> RunStats:
   """Predicts every test image of `source` and writes `<out_dir>/<image name>.pkl`.
 
+  `out_dir` is this run's alone: result pickles an earlier run left there are removed first, and
+  its `manifest.json` (`eval.manifest`) records the images planned, then the files written, so
+  `evaluate.py --results` can tell a folder cut short or mixed.
+
   Args:
     gt_masks: whether `source`'s detections are the ground-truth instances (then NOCS errors
       are collected too); default: the source's own `masks` attribute ('gt' when it has none,
@@ -83,16 +91,21 @@ def write_results(
     )
   gt_masks = source_masks == "gt"
   num = len(source) if max_images is None else min(max_images, len(source))
+  removed = manifest_lib.remove_stale(out_dir) if os.path.isdir(out_dir) else 0
+  manifest = manifest_lib.start(out_dir, num, writer="evaluate.py", masks=source_masks)
+  written: list[str] = []
+  done_images = 0
   pending: list[tuple[detections.TestImage, np.ndarray]] = []
   samples: list = []
   pred_nocs, gt_nocs = [], []
-  instances = skipped = 0
+  instances = skipped = impossible = 0
 
   def flush():
-    nonlocal samples, pending
+    nonlocal samples, pending, impossible
     if samples:
       out = predictor.predict_samples(samples)
       rts, scales = pose_matrices(out)
+      impossible += int(np.count_nonzero(~np.all(np.asarray(out.size) > 0, axis=-1)))
     offset = 0
     for image, keep in pending:
       k = int(keep.sum())
@@ -100,6 +113,7 @@ def write_results(
       empty = (np.zeros((0, 4, 4)), np.zeros((0, 3)))
       r, s = (rts[sl], scales[sl]) if k else empty
       _write_pickle(os.path.join(out_dir, image.name), _result(image, keep, r, s))
+      written.append(os.path.normpath(image.name))
       if gt_masks and k:
         pred_nocs.append(out.nocs[sl])
         gt_rot = image.gt_RTs[keep][:, :3, :3]
@@ -108,28 +122,39 @@ def write_results(
       offset += k
     samples, pending = [], []
 
-  for i in progress_lib.track(range(num), desc="predict", unit="image", enabled=progress):
-    image = source[i]
-    keep = np.zeros(len(image.class_ids), bool)
-    for j in np.flatnonzero(image.valid):
-      record = detections.detection_record(image, int(j))
-      # The one test-time sampling rule: the same detection gives the same sample (and pose)
-      # here as in `Predictor.predict` / predict.py, whatever its position.
-      s = eval_sampling.sample_for_eval(
-        record, predictor.num_points, predictor.crop_size, predictor.seed
-      )
-      if s is None:
-        continue
-      keep[j] = True
-      samples.append(s)
-      instances += 1
-    skipped += int(len(keep) - keep.sum())
-    pending.append((image, keep))
-    if len(samples) >= predictor.batch_size:
-      flush()
-  flush()
+  def where_it_stopped() -> str:
+    return (
+      f"at image {done_images + 1} of {num}; {len(written)} result files are in {out_dir}, "
+      f"which its {manifest_lib.MANIFEST} marks unfinished"
+    )
+
+  with logs.interrupt_note(where_it_stopped):
+    for i in progress_lib.track(range(num), desc="predict", unit="image", enabled=progress):
+      done_images = i
+      image = source[i]
+      keep = np.zeros(len(image.class_ids), bool)
+      for j in np.flatnonzero(image.valid):
+        record = detections.detection_record(image, int(j))
+        # The one test-time sampling rule: the same detection gives the same sample (and pose)
+        # here as in `Predictor.predict` / predict.py, whatever its position.
+        s = eval_sampling.sample_for_eval(
+          record, predictor.num_points, predictor.crop_size, predictor.seed
+        )
+        if s is None:
+          continue
+        keep[j] = True
+        samples.append(s)
+        instances += 1
+      skipped += int(len(keep) - keep.sum())
+      pending.append((image, keep))
+      if len(samples) >= predictor.batch_size:
+        flush()
+    flush()
+  manifest_lib.finish(out_dir, manifest, written)
   cat = lambda xs: np.concatenate(xs) if xs else None
-  return RunStats(num, instances, skipped, cat(pred_nocs), cat(gt_nocs), source_masks)
+  return RunStats(
+    num, instances, skipped, cat(pred_nocs), cat(gt_nocs), source_masks, removed, impossible
+  )
 
 
 def _gt_nocs(predictor: Predictor, rotations: np.ndarray, symmetric: np.ndarray) -> np.ndarray:

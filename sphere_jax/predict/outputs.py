@@ -3,7 +3,9 @@
 * `<stem>_poses.json`: per posed instance its class (name, 1-based id), rotation R (3x3, object
   -> camera), translation t and box size in metres (camera frame: x right, y down, z forward),
   score = the RANSAC inlier ratio, the detection score, the mask index and its box; masks that
-  gave no pose are listed under "skipped" with the reason.
+  gave no pose are listed under "skipped" with the reason; physically impossible poses are
+  flagged ("impossible: ..."): a non-finite one under "skipped" with its values, one with a box
+  side <= 0 (an undertrained model) in "instances" with an "impossible" key.
 * `results_<stem>.pkl`: a NOCS-format result (the keys NOCS / SPD `evaluate.py` read, as
   `eval/runner.py` writes them): pred_RTs (4x4 with the 3x3 block R ||s||), pred_scales
   (s / ||s||), pred_class_ids (1-based), pred_scores (the detection scores: 1 for masks without
@@ -27,8 +29,11 @@ from sphere_jax.predict.masks import Instances
 
 # Predictor.predict returns None for a mask with 16 valid depth pixels or fewer.
 NO_POSE_REASON = "16 or fewer mask pixels with depth"
-# A pose with NaN or inf (degenerate weights) is reported, never written as a result.
-NOT_FINITE_REASON = "the model's pose is not finite"
+# Physically impossible poses are flagged. A non-finite one (degenerate weights) is reported
+# with its values but never written as a result (no scorer reads NaN); one with a box side <= 0
+# (an undertrained model) is written as evaluate.py writes it, flagged in the poses file.
+NOT_FINITE_REASON = "impossible: the model's pose is not finite"
+NOT_POSITIVE_REASON = "impossible: a side of the model's box size is not positive (undertrained?)"
 
 
 def skip_reason(pose: PosePrediction | None) -> str | None:
@@ -39,6 +44,15 @@ def skip_reason(pose: PosePrediction | None) -> str | None:
   if not all(np.all(np.isfinite(f)) for f in fields):
     return NOT_FINITE_REASON
   return None
+
+
+def impossible_reason(pose: PosePrediction | None) -> str | None:
+  """Why a pose cannot be physical (not finite, a box side <= 0); None: nothing seen."""
+  if pose is None:
+    return None
+  if skip_reason(pose) == NOT_FINITE_REASON:
+    return NOT_FINITE_REASON
+  return NOT_POSITIVE_REASON if not np.all(np.asarray(pose.size) > 0) else None
 
 
 def to_json(value, indent: str = "") -> str:
@@ -55,6 +69,17 @@ def to_json(value, indent: str = "") -> str:
 
 def _floats(array) -> list:
   return np.asarray(array, np.float64).tolist()
+
+
+def _finite_or_text(values: dict) -> dict:
+  """JSON has no NaN or inf: those numbers are written as the strings 'nan', 'inf', '-inf'."""
+
+  def clean(v):
+    if isinstance(v, list):
+      return [clean(x) for x in v]
+    return v if np.isfinite(v) else str(v)
+
+  return {k: clean(v) for k, v in values.items()}
 
 
 def poses_document(
@@ -75,9 +100,16 @@ def poses_document(
       "class_id": cls + 1,
     }
     reason = skip_reason(pose)
+    if reason == NOT_FINITE_REASON:  # flagged with what the model said
+      values = {k: _floats(getattr(pose, k)) for k in ("rotation", "translation", "size")}
+      skipped.append({**entry, "reason": reason, **_finite_or_text(values)})
+      continue
     if reason is not None:
       skipped.append({**entry, "reason": reason})
       continue
+    flag = impossible_reason(pose)
+    if flag is not None:
+      entry["impossible"] = flag
     posed.append(
       {
         **entry,
