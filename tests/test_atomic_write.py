@@ -1,5 +1,6 @@
 """Tests of sphere_jax/io/atomic_write.py: a failed write leaves the old file and no leftovers."""
 
+import errno
 import json
 import os
 
@@ -32,3 +33,22 @@ def test_write_json_and_text_create_the_folder_and_replace_whole_files(tmp_path)
     atomic_write.write_json(path, {"x": float("nan")}, allow_nan=False)
   assert open(path).read() == "short"
   assert json.loads(atomic_write.write_json(path, []) and open(path).read()) == []
+
+
+def test_a_full_disk_error_names_the_file_it_was_writing(tmp_path):
+  """write() on a full disk raises ENOSPC with no file name; the error names the target."""
+  target = str(tmp_path / "results" / "results_0000.pkl")
+
+  def full_disk(tmp):
+    open(tmp, "wb").close()
+    raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+  with pytest.raises(OSError) as e:
+    atomic_write.write_atomic(target, full_disk)
+  assert str(e.value) == f"[Errno 28] No space left on device: '{target}'"
+  assert e.value.errno == errno.ENOSPC and not os.listdir(tmp_path / "results")
+  # An error that already names another file keeps it; a subclass stays itself.
+  other = PermissionError(errno.EACCES, "Permission denied", "/elsewhere")
+  assert atomic_write.named(other, target) is other
+  renamed = atomic_write.named(PermissionError(errno.EACCES, "denied"), target)
+  assert type(renamed) is PermissionError and renamed.filename == target

@@ -159,6 +159,49 @@ def test_runtime_names_bad_inputs_and_files(exported, tmp_path):
     export_runtime.load(str(evil))
 
 
+def _damaged_copy(path, out, change):
+  """A copy of the artefact at `path` with its arrays passed through change(dict) -> dict."""
+  with np.load(path, allow_pickle=False) as files:
+    arrays = {name: files[name] for name in files.files}
+  with open(out, "wb") as f:
+    np.savez(f, **change(arrays))
+  return str(out)
+
+
+def test_a_damaged_artefact_is_named_at_load_never_at_the_first_image(exported, tmp_path):
+  """Truncated, garbled, reshaped or NaN weights: each an ExportError naming the file, raised
+  by load (before any image), not an error of XLA's that blames the input."""
+  _, path = exported
+  data = open(path, "rb").read()
+  cut = tmp_path / "cut.jaxexport"
+  cut.write_bytes(data[: len(data) // 2])
+  garbled = lambda a: {**a, "function": np.frombuffer(  # noqa: E731
+    bytes(b ^ 0x5A for b in a["function"].tobytes()), np.uint8)}  # fmt: skip
+  reshaped = lambda a: {**a, "weight_00003": a["weight_00003"].reshape(-1)}  # noqa: E731
+  nan = lambda a: {**a, "weight_00002": a["weight_00002"] * np.nan}  # noqa: E731
+  cases = {
+    str(cut): r"cut\.jaxexport is not a sphere-jax exported model, or is damaged",
+    _damaged_copy(path, tmp_path / "garbled.jaxexport", garbled):
+      r"garbled\.jaxexport: its serialized function does not read .*the file is damaged",
+    _damaged_copy(path, tmp_path / "reshaped.jaxexport", reshaped):
+      r"reshaped\.jaxexport: weight_00003 is float32 \(\d+,\), but its function takes",
+    _damaged_copy(path, tmp_path / "nan.jaxexport", nan):
+      r"nan\.jaxexport: weight_00002 .* holds \d+ NaN or inf values: the model is damaged",
+  }  # fmt: skip
+  for damaged, message in cases.items():
+    with pytest.raises(export_runtime.ExportError, match=message):
+      inference.load_exported(damaged)
+
+
+def test_nan_weights_of_a_checkpoint_are_refused_naming_the_parameter():
+  weights = {"params": {"encoder": {"w": np.ones(3, np.float32)}}, "batch_stats": {}}
+  inference.check_finite_weights(weights, "checkpoint w/checkpoints/8")  # finite: fine
+  weights["params"]["encoder"]["w"][1] = np.inf
+  with pytest.raises(ValueError, match=r"checkpoint w/checkpoints/8: parameter "
+                     r"\['params'\]\['encoder'\]\['w'\] \(3,\) holds 1 NaN or inf"):  # fmt: skip
+    inference.check_finite_weights(weights, "checkpoint w/checkpoints/8")
+
+
 def test_export_cli_on_a_workdir(tmp_path, capsys):
   """`python -m sphere_jax.cli.export --workdir W --out F`: from a checkpoint written the way the
   training loop writes one (a TrainState under <step>/state)."""

@@ -44,7 +44,7 @@ from sphere_jax import progress as progress_lib
 from sphere_jax.data import label_fit
 from sphere_jax.data.formats import images, nocs
 from sphere_jax.data.skips import SkipLog
-from sphere_jax.io import safe_pickle
+from sphere_jax.io import atomic_write, safe_pickle
 
 SPLITS = {
   "camera_train": ("camera", "train"),
@@ -119,8 +119,7 @@ def image_list(root: str, source: str, split: str) -> list[str]:
   for scene in sorted(os.listdir(split_dir)):
     for color in sorted(glob.glob(os.path.join(split_dir, scene, "*_color.png"))):
       entries.append(f"{split}/{scene}/{os.path.basename(color).split('_')[0]}")
-  with open(path, "w") as f:
-    f.writelines(entry + "\n" for entry in entries)
+  atomic_write.write_text(path, "".join(entry + "\n" for entry in entries))
   return entries
 
 
@@ -249,8 +248,8 @@ def prepare_split(
         nocs.write_label(os.path.join(root, source, task.entry + "_label.pkl"), label)
         labelled.append(task.entry)
         instances += len(label.instance_ids)
-  with open(os.path.join(root, source, f"{split}_list.txt"), "w") as f:
-    f.writelines(entry + "\n" for entry in labelled)
+  list_path = os.path.join(root, source, f"{split}_list.txt")
+  atomic_write.write_text(list_path, "".join(entry + "\n" for entry in labelled))
   return SplitSummary(name, len(entries), len(labelled), instances, skips)
 
 

@@ -45,11 +45,25 @@ class ExportedModel:
         serialized = bytearray(files["function"].tobytes())
         count = int(self.metadata.get("num_weights", -1))
         weights = [files[f"weight_{i:05d}"] for i in range(count)]
-    except (OSError, KeyError, ValueError) as e:
-      raise ExportError(f"{self.path} is not a sphere-jax exported model: {e}") from e
-    if self.metadata.get("format") != FORMAT:
-      raise ExportError(f"{self.path}: format {self.metadata.get('format')!r}, expected {FORMAT!r}")
-    self.exported = jax.export.deserialize(serialized)
+    except FileNotFoundError:
+      raise
+    except Exception as e:  # noqa: BLE001 (a truncated zip, a garbled member: name the file)
+      raise ExportError(
+        f"{self.path} is not a sphere-jax exported model, or is damaged ({type(e).__name__}: "
+        f"{e}); export it again"
+      ) from e
+    if not isinstance(self.metadata, dict) or self.metadata.get("format") != FORMAT:
+      found = self.metadata.get("format") if isinstance(self.metadata, dict) else self.metadata
+      raise ExportError(f"{self.path}: format {found!r}, expected {FORMAT!r}")
+    try:  # the function's StableHLO parsed now, not at the first image
+      self.exported = jax.export.deserialize(serialized)
+      self.exported.mlir_module()
+    except Exception as e:  # noqa: BLE001 (garbled bytes fail in many ways: name the file)
+      raise ExportError(
+        f"{self.path}: its serialized function does not read ({type(e).__name__}: "
+        f"{str(e)[:200]}): the file is damaged; export it again"
+      ) from e
+    _check_weights(self.path, weights, self.exported.in_avals[: len(weights)])
     platform = jax.default_backend()
     if platform not in self.exported.platforms:
       raise ExportError(
@@ -85,6 +99,32 @@ class ExportedModel:
       arrays.append(value)
     out = self._call(self._weights, *arrays)
     return {name: np.asarray(value) for name, value in jax.device_get(out).items()}
+
+
+def _finite(w: np.ndarray) -> np.ndarray:
+  try:
+    return np.isfinite(w)
+  except TypeError:  # a dtype without isfinite: nothing to check
+    return np.ones(w.shape, bool)
+
+
+def _check_weights(path: str, weights: list, avals) -> None:
+  """Each weight has the shape and dtype the function takes, and finite values (NaN weights
+  used to be posed silently: an identity rotation with score 0)."""
+  if len(avals) != len(weights):
+    raise ExportError(f"{path}: {len(weights)} weights, but its function takes {len(avals)}")
+  for i, (w, aval) in enumerate(zip(weights, avals)):
+    if tuple(w.shape) != tuple(aval.shape) or w.dtype != aval.dtype:
+      raise ExportError(
+        f"{path}: weight_{i:05d} is {w.dtype} {tuple(w.shape)}, but its function takes "
+        f"{aval.dtype} {tuple(aval.shape)}: the file is damaged; export it again"
+      )
+    if w.dtype.kind not in "biu" and not np.all(_finite(w)):
+      bad = int(np.count_nonzero(~_finite(w)))
+      raise ExportError(
+        f"{path}: weight_{i:05d} {tuple(w.shape)} holds {bad} NaN or inf values: the model is "
+        "damaged (or its training diverged); it would pose nothing meaningful"
+      )
 
 
 def load(path: str) -> ExportedModel:

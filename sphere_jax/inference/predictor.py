@@ -257,9 +257,9 @@ class Predictor(ImagePoser):
     sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
     target = dict(zip(checkpoint_reading.WEIGHT_ENTRIES, abstract))
     target = checkpoint_reading.abstract_like(target, sharding)
-    weights, _ = checkpoint_reading.restore_weights(
-      os.path.join(workdir, "checkpoints"), target, step=step
-    )
+    checkpoints = os.path.join(workdir, "checkpoints")
+    weights, restored = checkpoint_reading.restore_weights(checkpoints, target, step=step)
+    check_finite_weights(weights, f"checkpoint {checkpoints}/{restored}")
     entries = (weights[name] for name in checkpoint_reading.WEIGHT_ENTRIES)
     return cls(config, model_def, *entries, seed=seed)
 
@@ -369,6 +369,19 @@ def check_image_inputs(
   if sym.shape != (num,):
     raise ValueError(f"symmetric has shape {sym.shape} but masks has {num} instances")
   return rgb, depth, k.astype(np.float32), masks, ids, sym
+
+
+def check_finite_weights(weights, where: str) -> None:
+  """Refuses weights holding NaN or inf, naming the first such parameter: a model with them
+  used to pose every instance silently (an identity rotation with score 0)."""
+  for path, leaf in jax.tree_util.tree_leaves_with_path(weights):
+    value = np.asarray(leaf)
+    if value.dtype.kind == "f" and not np.all(np.isfinite(value)):
+      bad = int(np.count_nonzero(~np.isfinite(value)))
+      raise ValueError(
+        f"{where}: parameter {jax.tree_util.keystr(path)} {value.shape} holds {bad} NaN or inf "
+        "values: the checkpoint is damaged (or the run diverged); pick another with --step"
+      )
 
 
 def pose_matrices(pred: PosePrediction) -> tuple[np.ndarray, np.ndarray]:

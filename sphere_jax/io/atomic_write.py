@@ -1,9 +1,10 @@
 """Files written whole or not at all: a temporary file beside the target, then `os.replace`.
 
 Everything the project writes for a user to keep (config.json, result pickles, metrics, study
-plans and tables, exported models, predictions) goes through `write_atomic`, so a crash, a full
-disk or a kill mid-write leaves the previous file or none, never a truncated one that a later
-reader would take as complete. `os.replace` is atomic within one file system, which is why the
+plans and tables, exported models, predictions, labels) goes through `write_atomic`, so a crash,
+a full disk or a kill mid-write leaves the previous file or none, never a truncated one that a
+later reader would take as complete; and its errors name the file (a full disk's ENOSPC from
+write() names none by itself). `os.replace` is atomic within one file system, which is why the
 temporary file sits in the target's folder; its name carries the process id, so two processes
 writing the same target never share one.
 """
@@ -24,10 +25,22 @@ def write_atomic(path: str, write: Callable[[str], None]) -> str:
   try:
     write(tmp)
     os.replace(tmp, path)
+  except OSError as e:
+    raise named(e, path) from e
   finally:
     if os.path.exists(tmp):
       os.remove(tmp)
   return path
+
+
+def named(error: OSError, path: str) -> OSError:
+  """`error` as one that names `path` (a full disk's ENOSPC from write() names no file; one
+  about the temporary file is about `path`): "[Errno 28] No space left on device: 'path'"."""
+  if error.filename not in (None, f"{path}.tmp{os.getpid()}"):
+    return error
+  if error.errno is None:
+    return type(error)(f"{path}: {error}")
+  return type(error)(error.errno, error.strerror, path)
 
 
 def write_bytes(path: str, data: bytes) -> str:

@@ -15,6 +15,7 @@ from matplotlib import ticker
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from sphere_jax.io import atomic_write
 from sphere_jax.train import tensorboard
 
 # What each logged scalar is, for the plot: (panel title, y-axis label with its unit).
@@ -64,8 +65,11 @@ class MetricsLog:
     if not self.enabled:
       return
     record = {"step": int(step), **{k: float(v) for k, v in metrics.items()}}
-    with open(self.path, "a") as f:
-      f.write(json.dumps(record) + "\n")
+    try:
+      with open(self.path, "a") as f:
+        f.write(json.dumps(record) + "\n")
+    except OSError as e:  # a full disk's ENOSPC names no file by itself
+      raise atomic_write.named(e, self.path) from e
     if self.events is not None:
       self.events.scalars(record["step"], {k: v for k, v in record.items() if k != "step"})
 

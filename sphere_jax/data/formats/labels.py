@@ -21,7 +21,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from sphere_jax.geometry import rotations
-from sphere_jax.io import safe_pickle
+from sphere_jax.io import atomic_write, safe_pickle
 
 # |R R^T - I| entries and |det R - 1| above this are not a rotation. Labels hold float32 rotations
 # from SVD / Rodrigues (error ~1e-6); a transposed, scaled or garbled matrix is off by O(1).
@@ -229,8 +229,7 @@ def write_label(path: str, label: NocsLabel) -> None:
     "instance_ids": [int(i) for i in label.instance_ids],
     "model_list": list(label.model_list),
   }
-  with open(os.fspath(path), "wb") as f:
-    pickle.dump(raw, f)
+  atomic_write.write_bytes(os.fspath(path), pickle.dumps(raw))  # whole or not at all, named
 
 
 def check_intrinsics(path: str, intrinsics: np.ndarray) -> np.ndarray:
