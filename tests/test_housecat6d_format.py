@@ -145,3 +145,94 @@ def test_missing_label_is_a_counted_skip(fixture, tmp_path):
   np.savetxt(os.path.join(root, "scene02", "intrinsics.txt"), np.eye(2))
   with pytest.raises(ValueError, match="scene02/intrinsics.txt"):
     housecat6d.HouseCat6DTrainSource(root)
+
+
+def _edit_label(root, scene, image, change):
+  path = os.path.join(root, scene, "labels", f"{image}_label.pkl")
+  with open(path, "rb") as f:
+    raw = pickle.load(f)
+  change(raw)
+  with open(path, "wb") as f:
+    pickle.dump(raw, f)
+  return path
+
+
+def test_every_bad_label_is_named_at_once_and_skip_bad_labels_trains_on_the_rest(fixture, tmp_path):
+  """A zero size, a negative box corner, a missing key, a rotation off orthonormal beyond the
+  repair tolerance: all four files named in one error (path, field, value) before training;
+  --skip_bad_labels (skip_bad_labels=True) trains on the image left and lists the four."""
+  import shutil
+
+  root = str(tmp_path / "copy")
+  shutil.copytree(fixture[0], root)
+  os.makedirs(os.path.join(root, "scene02", "labels"), exist_ok=True)
+  bad = [
+    _edit_label(root, "scene01", "000000", lambda r: r["gt_scales"].__setitem__(1, 0.0)),
+    _edit_label(root, "scene01", "000001", lambda r: r["bboxes"].__setitem__((0, 1), -4)),
+    _edit_label(root, "scene02", "000000", lambda r: r.pop("translations")),
+  ]
+  with pytest.raises(ValueError) as e:
+    housecat6d.HouseCat6DTrainSource(root, fill_holes=False)
+  lines = str(e.value).splitlines()
+  assert lines[0].startswith(f"3 label files of {root}/scene* cannot be used; fix them, or pass "
+                             "--skip_bad_labels")  # fmt: skip
+  assert lines[1:] == [
+    f"  {bad[0]}: gt_scales of instance 1 is zero",
+    f"  {bad[1]}: bboxes of instance 0 is [{', '.join(map(str, _box(bad[1])))}], not (y1, x1, "
+    "y2, x2) with 0 <= y1 <= y2 and 0 <= x1 <= x2; is the array transposed?",
+    f"  label file {bad[2]} lacks keys ['translations']",
+  ]
+  # The test images' labels are checked whole at construction too (no skipping there).
+  _edit_label(root, "test_scene1", "000000", lambda r: r["rotations"].__imul__(1.05))
+  with pytest.raises(ValueError, match=r"1 label files of .*test_scene\* cannot be used; fix "
+                     r"them \(evaluation scores every labelled image\):\n  .*000000_label\.pkl: "
+                     r"rotations of instance 0 is not a rotation"):  # fmt: skip
+    housecat6d.HouseCat6DTestSource(root, fill_holes=False)
+  # Skipping: nothing left but the errors' files named.
+  os.remove(bad[1])
+  shutil.copy(os.path.join(fixture[0], "scene01", "labels", "000001_label.pkl"), bad[1])
+  source = housecat6d.HouseCat6DTrainSource(root, fill_holes=False, skip_bad_labels=True)
+  assert len(source) == 1 and len(source.bad_labels) == 2
+  assert source.skips.files()["bad label file (--skip_bad_labels)"] == [bad[0], bad[2]]
+
+
+def _box(path):
+  with open(path, "rb") as f:
+    return pickle.load(f)["bboxes"][0].tolist()
+
+
+def test_a_nearly_orthonormal_rotation_is_repaired_and_counted(fixture, tmp_path):
+  """HouseCat6D ships rotations off orthonormal by ~1e-3 (a relative scale error of 5e-4):
+  within labels.REPAIR_ATOL the nearest rotation is used and the repair counted."""
+  import shutil
+
+  from sphere_jax.data.formats import labels
+
+  root = str(tmp_path / "copy")
+  shutil.copytree(fixture[0], root)
+  path = _edit_label(root, "scene02", "000000", lambda r: r["rotations"].__imul__(1.002))
+  repairs = []
+  label = housecat6d.read_label(path, repairs)
+  assert repairs == [f"{path} (instance 0)"]
+  r = label.rotations[0].astype(np.float64)
+  np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-6)  # orthonormal now
+  want = fixture[1]["scene02"][0]["label"]["rotations"][0]  # the unscaled rotation
+  np.testing.assert_allclose(r, want, atol=1e-6)  # the nearest rotation of 1.002 R is R
+  assert labels.ROTATION_ATOL < 2 * 0.002 + 0.002**2 <= labels.REPAIR_ATOL
+  source = housecat6d.HouseCat6DTrainSource(root, fill_holes=False)
+  assert source.repaired == [f"{path} (instance 0)"]
+
+
+def test_scene_folders_one_level_deeper_are_read_and_strays_named(fixture, tmp_path):
+  import shutil
+
+  root = str(tmp_path / "nested")
+  os.makedirs(os.path.join(root, "scene1-10"))
+  shutil.copytree(os.path.join(fixture[0], "scene01"), os.path.join(root, "scene1-10", "scene01"))
+  shutil.copytree(os.path.join(fixture[0], "scene02"), os.path.join(root, "scene02"))  # flat
+  source = housecat6d.HouseCat6DTrainSource(root, fill_holes=False)
+  assert len(source) == 4  # 3 instances of the nested scene01, 1 of the flat scene02
+  os.makedirs(os.path.join(root, "scene_notes"))
+  with pytest.raises(FileNotFoundError, match=r"scene_notes matches the scene pattern 'scene\*' "
+                     r"but is no scene folder \(no rgb/\)"):  # fmt: skip
+    housecat6d.HouseCat6DTrainSource(root, fill_holes=False)

@@ -296,8 +296,11 @@ def test_depth_in_another_unit_stops_the_readers_naming_the_file(broken, unit_mm
     path = os.path.join(broken, "real", entry + "_depth.png")
     mm = cv2.imread(path, cv2.IMREAD_UNCHANGED).astype(np.float64)
     write_png(path, np.clip(mm / unit_mm, 0, 65535).astype(np.uint16))
-    with pytest.raises(ValueError, match=rf"{re.escape(path)}: the masked objects lie .* m away "
-                       rf"\(median\), {word} than .*: the readers take uint16 millimetre depth"):
+    with pytest.raises(
+      ValueError,
+      match=rf"{re.escape(path)}: the masked objects lie .* m away "
+      rf"\(median\), {word} than .*: the readers take uint16 millimetre depth",
+    ):
       read()
 
 
@@ -323,3 +326,41 @@ def test_synthetic_generator_output_reads_back(tmp_path):
     np.testing.assert_allclose(record.size, label.scales[i] * label.sizes[i], rtol=1e-6)
   image = nocs.NocsTestSource(root, "CAMERA25", masks="gt")[0]
   assert image.valid.any() and len(image.gt_class_ids) == len(image.class_ids)
+
+
+def test_every_bad_nocs_label_is_named_at_once(broken):
+  camera = os.path.join(broken, "camera/train/00000")
+  bad = []
+  for name, key, value in (("0000", "scales", np.float32([0.2, -1.0])), ("0001", "class_ids", [9])):
+    path = os.path.join(camera, f"{name}_label.pkl")
+    with open(path, "rb") as f:
+      raw = pickle.load(f)
+    raw[key] = value
+    with open(path, "wb") as f:
+      pickle.dump(raw, f)
+    bad.append(path)
+  with pytest.raises(ValueError) as e:
+    nocs.NocsTrainSource(broken, "camera")
+  lines = str(e.value).splitlines()
+  assert lines[0].startswith("2 label files of ") and "--skip_bad_labels" in lines[0]
+  assert lines[1].startswith(f"  {bad[0]}: scales of instance 1 is -1.0, not positive")
+  assert lines[2].startswith(f"  {bad[1]}: class_ids of instance 0 is 9, outside 1..6")
+  with pytest.raises(ValueError, match="no annotated instances"):  # both images were bad
+    nocs.NocsTrainSource(broken, "camera", skip_bad_labels=True)
+
+
+def test_the_training_loop_lists_skipped_labels_in_the_workdir(tmp_path, capsys):
+  from sphere_jax.train import loop
+
+  loop._report_labels(
+    str(tmp_path), ["a_label.pkl: scales of instance 0 is 0.0"], ["b (instance 1)"]
+  )
+  assert (
+    tmp_path / "skipped_labels.txt"
+  ).read_text() == "a_label.pkl: scales of instance 0 is 0.0\n"
+  assert capsys.readouterr().out == (
+    "labels: 1 rotations within 0.01 of orthonormal re-orthonormalised; 1 bad label files "
+    f"skipped (listed in {tmp_path / 'skipped_labels.txt'})\n"
+  )
+  loop._report_labels(str(tmp_path), [], [])  # a resume with the labels fixed
+  assert not (tmp_path / "skipped_labels.txt").exists() and capsys.readouterr().out == ""

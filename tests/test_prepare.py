@@ -99,6 +99,11 @@ def test_unreadable_image_is_a_named_skip(tmp_path):
     f"cannot decode image (corrupt or not an image): {bad}"
   ]
   assert len(reasons["no object model size"]) == 2
+  # Each names the files it looked in (the model's bbox.txt, then the points pickle).
+  models = os.path.join(root, "obj_models")
+  for message in reasons["no object model size"]:
+    assert f": looked for {models}/train/" in message and "/bbox.txt, and model " in message
+    assert message.endswith(f" in {models}/camera_train.pkl")
 
 
 def test_command_line_names_a_bad_split_in_one_line_and_writes_nothing(tmp_path, capsys):

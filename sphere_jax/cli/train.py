@@ -41,6 +41,11 @@ def define_flags(fv: flags.FlagValues, argv: list[str] | None = None) -> None:
     "step", None, "with --resume: continue from this checkpoint (default: newest intact)",
     flag_values=fv,
   )  # fmt: skip
+  flags.DEFINE_bool(
+    "skip_bad_labels", False, "train on the other images when label files cannot train (the "
+    "skipped ones go to <workdir>/skipped_labels.txt); --config.data.skip_bad_labels=True",
+    flag_values=fv,
+  )  # fmt: skip
 
 
 def resolve_config(fv: flags.FlagValues):
@@ -79,6 +84,8 @@ def resolve_config(fv: flags.FlagValues):
     config_lib.import_extensions(config, where=f"--config {fv['config'].config_filename}")
     config_lib.extensions.record(config)  # config.json names the modules the run needs
     config_lib.validate(config)
+  if fv.skip_bad_labels:
+    config.data.skip_bad_labels = True
   config_lib.check_registered(config)  # the loss, the grid and the image backbone
   return config, workdir
 

@@ -141,6 +141,10 @@ def default_config() -> ml_collections.ConfigDict:
   c.data.mix_ratio = (3, 1)  # CAMERA : REAL for real275 training
   c.data.records = ""  # per-instance record shards (sphere_jax.data.records); '' = decode PNGs
   c.data.fill_holes = False  # REAL depth hole filling (predecessors' fill_missing)
+  # Train on the other images when label files cannot train (train.py --skip_bad_labels):
+  # every bad one is listed in <workdir>/skipped_labels.txt. Off: they are all named, and
+  # nothing trains.
+  c.data.skip_bad_labels = False
   c.data.use_composed_depth = True  # CAMERA composed depth when present (train; CAMERA25 test)
   # fill_missing on CAMERA depth too (training images and the CAMERA25 test images), as
   # AG-Pose provider/nocs_dataset.py (every depth image it reads) and VI-Net provider/dataset.py

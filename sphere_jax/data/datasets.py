@@ -201,21 +201,38 @@ def _png_train_sources(config: ml_collections.ConfigDict):
   d = config.data
   name = _check_name(config)
   # CAMERA depth holes filled as REAL's when data.fill_holes_camera (AG-Pose, VI-Net).
+  skip = bool(d.get("skip_bad_labels", False))
   camera_kw = dict(
-    use_composed_depth=d.use_composed_depth, fill_holes=bool(d.get("fill_holes_camera", False))
+    use_composed_depth=d.use_composed_depth,
+    fill_holes=bool(d.get("fill_holes_camera", False)),
+    skip_bad_labels=skip,
   )
   if name in ("synthetic", "camera25"):
     return [nocs.NocsTrainSource(d.root, "camera", **camera_kw)], None
   if name == "real275":
     camera = nocs.NocsTrainSource(d.root, "camera", **camera_kw)
-    real = nocs.NocsTrainSource(d.root, "real", fill_holes=d.fill_holes)
+    real = nocs.NocsTrainSource(d.root, "real", fill_holes=d.fill_holes, skip_bad_labels=skip)
     return [camera, real], list(d.mix_ratio)
-  return [housecat6d.HouseCat6DTrainSource(d.root, fill_holes=d.fill_holes)], None
+  source = housecat6d.HouseCat6DTrainSource(d.root, fill_holes=d.fill_holes, skip_bad_labels=skip)
+  return [source], None
 
 
-def train_dataset(config, *, batch_size: int, shard_index: int = 0, shard_count: int = 1):
-  """This process's infinite stream of training `Batch`es."""
-  sources, weights = train_sources(config)
+SKIPPED_LABELS = "skipped_labels.txt"
+
+
+def label_report(sources) -> tuple[list[str], list[str]]:
+  """(the bad label files the sources skipped, with their reasons; the rotations they
+  re-orthonormalised) of train sources (record shards have none)."""
+  bad = [m for s in sources for m in getattr(s, "bad_labels", [])]
+  return bad, [r for s in sources for r in getattr(s, "repaired", [])]
+
+
+def train_dataset(
+  config, *, batch_size: int, shard_index: int = 0, shard_count: int = 1, sources=None
+):
+  """This process's infinite stream of training `Batch`es; `sources`: `train_sources(config)`
+  built already (the training loop reads their label report)."""
+  sources, weights = train_sources(config) if sources is None else sources
   return pipeline.make_train_dataset(
     sources,
     weights,

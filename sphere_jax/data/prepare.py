@@ -90,11 +90,22 @@ class ModelSizes:
         dims = _read_numbers(path, 3)
         scale = float(np.linalg.norm(dims))
         return (dims / scale).astype(np.float32), scale
-    pickle_path = os.path.join(models, f"{self.source}_{self.split}.pkl")
-    points = _load_model_points(pickle_path).get(line.model_id)
+    points = _load_model_points(self.points_file()).get(line.model_id)
     if points is None:
       return None
     return (2.0 * np.abs(np.asarray(points)).max(0)).astype(np.float32), None
+
+  def points_file(self) -> str:
+    return os.path.join(self.root, "obj_models", f"{self.source}_{self.split}.pkl")
+
+  def looked_for(self, line: images.MetaLine) -> str:
+    """Where `lookup` looked for a meta line's model, for the message when it found nothing."""
+    models = os.path.join(self.root, "obj_models")
+    if self.source == "camera":
+      first = os.path.join(models, self.split, line.synset, line.model_id, "bbox.txt")
+    else:
+      first = os.path.join(models, f"real_{self.split}", line.model_id + ".txt")
+    return f"{first}, and model {line.model_id!r} in {self.points_file()}"
 
 
 def _read_numbers(path: str, count: int) -> np.ndarray:
@@ -177,7 +188,7 @@ def annotate_image(task: _Task) -> tuple[nocs.NocsLabel | None, list[tuple[str, 
       skips.append((f"unreadable object model file ({e})", where))
       continue
     if size is None:
-      skips.append(("no object model size", where))
+      skips.append(("no object model size", f"{where}: looked for {task.models.looked_for(line)}"))
       continue
     sizes, metric_scale = size
     try:

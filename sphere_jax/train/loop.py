@@ -30,7 +30,8 @@ from sphere_jax import config as config_lib
 from sphere_jax import logs
 from sphere_jax import progress as progress_lib
 from sphere_jax.data import datasets
-from sphere_jax.io import checkpoint_reading
+from sphere_jax.data.formats import labels
+from sphere_jax.io import atomic_write, checkpoint_reading
 from sphere_jax.models import image_features
 from sphere_jax.train import checkpoint as ckpt_lib
 from sphere_jax.train import parallel, shared_ts
@@ -92,12 +93,15 @@ def train(
   tc = config.train
 
   ######## 2. Input pipeline ########
+  sources = datasets.train_sources(config)  # every label read and checked here
+  bad_labels, repaired = datasets.label_report(sources[0])
   data_iter = iter(
     datasets.train_dataset(
       config,
       batch_size=local_batch,
       shard_index=jax.process_index(),
       shard_count=jax.process_count(),
+      sources=sources,
     )
   )
 
@@ -138,6 +142,7 @@ def train(
       checkpointer = _checkpointer(checkpoints, tc, read_only=False)
     if is_lead:
       config_lib.write_config(config, workdir)
+      _report_labels(workdir, bad_labels, repaired)
     log = MetricsLog(
       workdir,
       resume_step=start if resume else None,
@@ -192,6 +197,21 @@ def train(
       bar.close()
       _finish(checkpointer, data_iter, log, failed)
   return state
+
+
+def _report_labels(workdir: str, bad: list[str], repaired: list[str]) -> None:
+  """The label summary line, and the skipped files (--skip_bad_labels) in the workdir."""
+  path = os.path.join(workdir, datasets.SKIPPED_LABELS)
+  if bad:
+    atomic_write.write_text(path, "".join(line.replace("\n", " ") + "\n" for line in bad))
+  elif os.path.exists(path):
+    os.remove(path)  # a resume whose labels were fixed
+  if bad or repaired:
+    print(
+      f"labels: {len(repaired)} rotations within {labels.REPAIR_ATOL:g} of orthonormal "
+      f"re-orthonormalised; {len(bad)} bad label files skipped"
+      + (f" (listed in {path})" if bad else "")
+    )
 
 
 def _checkpointer(directory: str, tc, *, read_only: bool) -> ckpt_lib.Checkpointer:

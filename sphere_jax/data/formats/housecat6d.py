@@ -40,10 +40,11 @@ def read_intrinsics(path: str) -> np.ndarray:
   return labels.check_intrinsics(path, [k[0, 0], k[1, 1], k[0, 2], k[1, 2]])
 
 
-def read_label(path: str) -> NocsLabel:
+def read_label(path: str, repairs: list[str] | None = None) -> NocsLabel:
   """Reads a HouseCat6D `_label.pkl` as a `NocsLabel`: scale = ||gt_scales||, size = dims/scale.
 
-  So scale * size is the metric box and [scale R | t] is the gt_RTs AG-Pose evaluates.
+  So scale * size is the metric box and [scale R | t] is the gt_RTs AG-Pose evaluates. A
+  rotation within `labels.REPAIR_ATOL` of orthonormal is re-orthonormalised, noted in `repairs`.
   """
   raw = labels.load_dict(path, "label file", _KEYS)
   try:
@@ -67,13 +68,35 @@ def read_label(path: str) -> NocsLabel:
     model_list=[""] * n,
     handle_visibility=np.ones(n, bool),
   )
+  label = labels.repaired(path, label, repairs)
   labels.check_label(path, label, len(CATEGORIES))
   return label
 
 
+def scene_folders(root: str, pattern: str) -> list[str]:
+  """The scene folders (holding rgb/) matching `pattern` under root, sorted, one level deeper
+  too: third-party scripts group the scenes as `scene1-10/scene01`. A matching folder that is
+  neither a scene nor holds scenes is an error naming it (it used to be skipped silently)."""
+  scenes = []
+  for folder in sorted(d for d in glob.glob(os.path.join(root, pattern)) if os.path.isdir(d)):
+    if os.path.isdir(os.path.join(folder, "rgb")):
+      scenes.append(folder)
+      continue
+    nested = sorted(glob.glob(os.path.join(folder, pattern)))
+    nested = [d for d in nested if os.path.isdir(os.path.join(d, "rgb"))]
+    if not nested:
+      raise FileNotFoundError(
+        f"{folder} matches the scene pattern {pattern!r} but is no scene folder (no rgb/) and "
+        f"holds none one level deeper ({folder}/{pattern}/rgb/); move it, or point data.root "
+        "at the folder of the scenes"
+      )
+    scenes += nested
+  return scenes
+
+
 def _scene_images(root: str, pattern: str) -> list[tuple[str, str]]:
   """Sorted (scene dir, image id) pairs of the scenes matching `pattern` under root."""
-  scenes = sorted(d for d in glob.glob(os.path.join(root, pattern)) if os.path.isdir(d))
+  scenes = scene_folders(root, pattern)
   pairs = []
   for scene in scenes:
     for path in sorted(glob.glob(os.path.join(scene, "rgb", "*.png"))):
@@ -101,16 +124,25 @@ class HouseCat6DTrainSource(TableSource):
     fill_holes: `images.fill_missing` on the depth (AG-Pose always fills HouseCat6D depth).
     min_valid_pixels: an instance needs this many mask pixels with depth, else
       `__getitem__` returns None and logs the file in `skips`.
+    skip_bad_labels: train on the other images when label files cannot train (`bad_labels`
+      lists them); default: labels.BadLabels naming every one of them.
   """
 
   def __init__(
-    self, root: str, scenes: str = "scene*", fill_holes: bool = True, min_valid_pixels: int = 1
+    self,
+    root: str,
+    scenes: str = "scene*",
+    fill_holes: bool = True,
+    min_valid_pixels: int = 1,
+    skip_bad_labels: bool = False,
   ):
     self.root = os.path.abspath(root)
     self.fill_holes = fill_holes
     self.min_valid_pixels = min_valid_pixels
     self.skips = SkipLog()
     self.images: list[tuple[str, str]] = []
+    self.bad_labels: list[str] = []  # every label file that cannot train, with the reason
+    self.repaired: list[str] = []  # rotations re-orthonormalised ('path (instance i)')
     scene_intrinsics: dict[str, np.ndarray] = {}
     rows = []
     for scene, image in _scene_images(self.root, scenes):
@@ -118,7 +150,12 @@ class HouseCat6DTrainSource(TableSource):
       if not os.path.isfile(label_path):
         self.skips.add("no label file", label_path)
         continue
-      label = read_label(label_path)
+      try:  # every label is checked before training: all bad files reported at once
+        label = read_label(label_path, self.repaired)
+      except ValueError as e:
+        self.bad_labels.append(str(e))
+        self.skips.add("bad label file (--skip_bad_labels)", label_path)
+        continue
       if len(label.instance_ids) == 0:
         self.skips.add("label without instances", label_path)
         continue
@@ -126,6 +163,7 @@ class HouseCat6DTrainSource(TableSource):
         scene_intrinsics[scene] = read_intrinsics(os.path.join(scene, "intrinsics.txt"))
       rows.append(label)
       self.images.append((scene, image))
+    labels.check_all(self.bad_labels, f"{root}/{scenes}", skip=skip_bad_labels)
     if self.skips:
       logging.warning("HouseCat6DTrainSource(%s): skipped\n%s", root, self.skips.summary())
     if not rows:
@@ -173,12 +211,19 @@ class HouseCat6DTestSource:
     self.fill_holes = fill_holes
     self.skips = SkipLog()
     self.images = []
+    self.repaired: list[str] = []
+    bad = []
     for scene, image in _scene_images(self.root, scenes):
       label_path = _paths(scene, image)[3]
-      if os.path.isfile(label_path):
-        self.images.append((scene, image))
-      else:
+      if not os.path.isfile(label_path):
         self.skips.add("no label file", label_path)
+        continue
+      try:  # all of them now: a bad one is named with every other, not at its image
+        read_label(label_path, self.repaired)
+      except ValueError as e:
+        bad.append(str(e))
+      self.images.append((scene, image))
+    labels.check_all(bad, f"{root}/{scenes}", skip=False, skippable=False)
     if not self.images:
       raise ValueError(f"no labelled test images in {root}/{scenes}")
 

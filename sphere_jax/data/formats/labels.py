@@ -7,8 +7,9 @@ the file, the field and, for per-instance values, the instance index:
 * every per-instance field holds one entry per instance (a bare reshape error named neither);
 * every float is finite (a NaN rotation otherwise surfaced as a non-finite loss, hundreds of steps
   later, naming no sample);
-* rotations are proper rotations (R R^T = I, det R = +1, to `ROTATION_ATOL`), (4, 4) poses have
-  the bottom row [0, 0, 0, 1] and a 3x3 block s R with R a rotation: a transposed pose fails both;
+* rotations are proper rotations (R R^T = I, det R = +1, to `ROTATION_ATOL`; a label rotation
+  off by at most `REPAIR_ATOL` is re-orthonormalised first and counted), (4, 4) poses have the
+  bottom row [0, 0, 0, 1] and a 3x3 block s R with R a rotation: a transposed pose fails both;
 * boxes (y1, x1, y2, x2) are ordered with non-negative corners, which a (4, n) box array read as
   (n, 4) for n = 4 almost never is;
 * scales are positive; class ids lie in 1..num_classes (the files are 1-based).
@@ -26,6 +27,10 @@ from sphere_jax.io import atomic_write, safe_pickle
 # |R R^T - I| entries and |det R - 1| above this are not a rotation. Labels hold float32 rotations
 # from SVD / Rodrigues (error ~1e-6); a transposed, scaled or garbled matrix is off by O(1).
 ROTATION_ATOL = 1e-3
+# A label rotation off by more than ROTATION_ATOL but at most this (HouseCat6D ships some at
+# ~1e-3: a relative scale error of 5e-4) is replaced by the nearest rotation (SVD, det +1) and
+# counted (`read_label(repairs=...)`); beyond it the label is refused.
+REPAIR_ATOL = 1e-2
 LABEL_KEYS = ("class_ids", "bboxes", "scales", "sizes", "rotations", "translations")
 
 
@@ -125,9 +130,7 @@ def check_finite(path: str, **fields: np.ndarray) -> None:
 
 def check_rotations(path: str, key: str, rotations: np.ndarray) -> None:
   """(n, 3, 3) proper rotations, else a ValueError naming the field and the instance."""
-  r = rotations.astype(np.float64)
-  off = np.abs(r @ np.swapaxes(r, -1, -2) - np.eye(3)).max(axis=(-1, -2), initial=0.0)
-  det = np.linalg.det(r) if len(r) else np.ones(0)
+  off, det = _orthonormality(rotations)
   bad = (off > ROTATION_ATOL) | (np.abs(det - 1.0) > ROTATION_ATOL)
   if bad.any():
     i = int(np.flatnonzero(bad)[0])
@@ -135,6 +138,25 @@ def check_rotations(path: str, key: str, rotations: np.ndarray) -> None:
       f"{path}: {key} of instance {i} is not a rotation (|R R^T - I| = {off[i]:.3g}, det "
       f"{det[i]:.3g}); is it transposed, scaled or not a 3x3 rotation?"
     )
+
+
+def _orthonormality(rotations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+  r = rotations.astype(np.float64)
+  off = np.abs(r @ np.swapaxes(r, -1, -2) - np.eye(3)).max(axis=(-1, -2), initial=0.0)
+  return off, (np.linalg.det(r) if len(r) else np.ones(0))
+
+
+def repair_rotations(rotations: np.ndarray) -> tuple[np.ndarray, list[int]]:
+  """(rotations with the nearly orthonormal ones replaced by their nearest rotation, the
+  indices replaced): those off by more than ROTATION_ATOL and at most REPAIR_ATOL, det > 0."""
+  off, det = _orthonormality(rotations)
+  fix = (off > ROTATION_ATOL) & (off <= REPAIR_ATOL) & (np.abs(det - 1.0) <= 3 * REPAIR_ATOL)
+  if not fix.any():
+    return rotations, []
+  out = np.array(rotations, copy=True)
+  u, _, vt = np.linalg.svd(out[fix].astype(np.float64))
+  out[fix] = (u @ vt).astype(out.dtype)  # det(u vt) = +1: the det > 0 inputs stay proper
+  return out, np.flatnonzero(fix).tolist()
 
 
 def check_poses(path: str, key: str, rts: np.ndarray) -> None:
@@ -195,8 +217,19 @@ def check_label(path: str, label: NocsLabel, num_classes: int) -> None:
   check_class_ids(path, "class_ids", label.class_ids, num_classes)
 
 
-def read_label(path: str, num_classes: int = 6) -> NocsLabel:
-  """Reads and checks a NOCS `*_label.pkl` (DPDN's keys); errors name the file and field."""
+def repaired(path: str, label: NocsLabel, repairs: list[str] | None) -> NocsLabel:
+  """`label` with its nearly orthonormal rotations re-orthonormalised (`repair_rotations`),
+  each noted in `repairs` as 'path (instance i)'."""
+  rotations, fixed = repair_rotations(label.rotations)
+  if repairs is not None:
+    repairs.extend(f"{path} (instance {i})" for i in fixed)
+  return label._replace(rotations=rotations) if fixed else label
+
+
+def read_label(path: str, num_classes: int = 6, repairs: list[str] | None = None) -> NocsLabel:
+  """Reads and checks a NOCS `*_label.pkl` (DPDN's keys); errors name the file and field.
+
+  A rotation within REPAIR_ATOL of orthonormal is re-orthonormalised, noted in `repairs`."""
   raw = load_dict(path, "label file", (*LABEL_KEYS, "instance_ids"))
   try:
     n = len(raw["instance_ids"])
@@ -213,8 +246,37 @@ def read_label(path: str, num_classes: int = 6) -> NocsLabel:
     model_list=text_list(raw, "model_list", path, n),
     handle_visibility=field(raw, "handle_visibility", path, bool, (n,), np.ones(n)),
   )
+  label = repaired(path, label, repairs)
   check_label(path, label, num_classes)
   return label
+
+
+class BadLabels(ValueError):
+  """Label files a dataset cannot use, all of them at once (`problems`: one message each,
+  naming the file, the field and the value)."""
+
+  def __init__(self, problems: list[str], what: str, skippable: bool):
+    self.problems = list(problems)
+    shown = problems[:MAX_LISTED]
+    more = len(problems) - len(shown)
+    fix = (
+      "fix them, or pass --skip_bad_labels to train on the others (the skipped files are "
+      "listed in the workdir's skipped_labels.txt)"
+      if skippable
+      else "fix them (evaluation scores every labelled image)"
+    )
+    lines = [f"{len(problems)} label files of {what} cannot be used; {fix}:"]
+    lines += [f"  {p}" for p in shown] + ([f"  ... and {more} more"] if more else [])
+    super().__init__("\n".join(lines))
+
+
+MAX_LISTED = 20  # bad label files a BadLabels message lists (the count is always exact)
+
+
+def check_all(problems: list[str], what: str, *, skip: bool, skippable: bool = True) -> None:
+  """Raises BadLabels for `problems` unless `skip` (training with --skip_bad_labels)."""
+  if problems and not (skip and skippable):
+    raise BadLabels(problems, what, skippable)
 
 
 def write_label(path: str, label: NocsLabel) -> None:

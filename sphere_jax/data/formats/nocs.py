@@ -77,6 +77,8 @@ class NocsTrainSource(TableSource):
       missing is an error, never a silent fall back (VI-Net's fall-back: docs/conventions.md#nocs).
     fill_holes: run `images.fill_missing` on every depth image (REAL275 in the predecessors).
     min_valid_pixels: an instance needs this many mask pixels with depth.
+    skip_bad_labels: train on the other images when label files cannot train (`bad_labels`
+      lists them); default: labels.BadLabels naming every one of them.
   """
 
   def __init__(
@@ -87,6 +89,7 @@ class NocsTrainSource(TableSource):
     use_composed_depth: bool = True,
     fill_holes: bool = False,
     min_valid_pixels: int = 1,
+    skip_bad_labels: bool = False,
   ):
     self.root = os.path.abspath(root)
     self.source = source
@@ -104,6 +107,8 @@ class NocsTrainSource(TableSource):
       else "raw"
     )
     self.entries: list[str] = []
+    self.bad_labels: list[str] = []  # every label file that cannot train, with the reason
+    self.repaired: list[str] = []  # rotations re-orthonormalised ('path (instance i)')
     rows = []
     for entry in entries:
       prefix = os.path.join(self.root, source, entry)
@@ -113,12 +118,18 @@ class NocsTrainSource(TableSource):
         continue
       if not os.path.isfile(prefix + "_color.png"):
         raise FileNotFoundError(f"label {label_path} has no image {prefix}_color.png")
-      label = read_label(label_path)
+      try:  # every label is checked before training: all bad files reported at once
+        label = labels.read_label(label_path, len(CATEGORIES), self.repaired)
+      except ValueError as e:
+        self.bad_labels.append(str(e))
+        self.skips.add("bad label file (--skip_bad_labels)", label_path)
+        continue
       if len(label.instance_ids) == 0:
         self.skips.add("label without instances", label_path)
         continue
       rows.append(label)
       self.entries.append(entry)
+    labels.check_all(self.bad_labels, list_path, skip=skip_bad_labels)
     if self.skips:
       logging.warning("NocsTrainSource(%s): skipped\n%s", list_path, self.skips.summary())
     if not rows:
