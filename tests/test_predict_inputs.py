@@ -305,6 +305,33 @@ def test_binary_mask_folder_one_instance_per_file(tmp_path):
     masks.read_instances(str(tmp_path / "empty"), (H, W), 6, classes=np.array([0]))
 
 
+@pytest.mark.parametrize("on", [1, 255])
+def test_a_single_binary_mask_png_is_one_object_never_the_background(tmp_path, on):
+  """A 0/255 (or 0/1) mask PNG used to be read as an id mask: its object became the background
+  (a box of the whole image). It is one object, the non-zero pixels; --classes names it."""
+  binary = np.zeros((H, W), np.uint8)
+  binary[2:4, 3:6] = on
+  path = _png(tmp_path / "cup.png", binary)
+  got = masks.read_instances(path, (H, W), 6, classes=np.array([5]))
+  np.testing.assert_array_equal(got.masks, [binary > 0])
+  np.testing.assert_array_equal(got.bboxes, [[2, 3, 4, 6]])
+  np.testing.assert_array_equal(got.class_ids, [5])
+  with pytest.raises(ValueError, match=rf"--masks .*cup\.png is a single binary mask \(values "
+                     rf"\[0, {on}\]\): pass --classes NAME"):  # fmt: skip
+    masks.read_instances(path, (H, W), 6)
+
+
+def test_an_image_that_is_not_a_mask_is_refused(tmp_path):
+  depth = (np.arange(H * W).reshape(H, W) * 37 + 500).astype(np.uint16)  # a depth PNG
+  with pytest.raises(ValueError, match=r"--masks .*d\.png is not an instance mask: 48 distinct "
+                     r"values up to 2239 \(a depth or colour image\?\)"):  # fmt: skip
+    masks.read_instances(_png(tmp_path / "d.png", depth), (H, W), 6, classes=np.array([0]))
+  photo = np.random.default_rng(0).integers(0, 256, (H, W, 3), np.uint8)
+  _png(tmp_path / "m" / "photo.png", photo)
+  with pytest.raises(ValueError, match=r"photo\.png is not a binary mask: 48 distinct values"):
+    masks.read_instances(str(tmp_path / "m"), (H, W), 6, classes=np.array([0]))
+
+
 def _results(**overrides):
   m = np.zeros((H, W, 2), bool)
   m[0, 0:2, 0] = True

@@ -2,14 +2,17 @@
 
 * An id PNG, the official NOCS `*_mask.png` (HouseCat6D's `instance/*.png` alike): each pixel
   holds an instance id, 255 where there is no object (`images.load_mask` reads channel 2, as the
-  dataset readers). Each instance's class comes from the NOCS `*_meta.txt` (`inst class ...`
+  dataset readers). A PNG whose only values are {0, 1} or {0, 255}, with no class file beside
+  it, is a single binary mask: one object, the non-zero pixels, its class from `--classes`. An
+  image with more than `MAX_INSTANCE_IDS` values (or values above 255) is refused: a depth or
+  colour image, not a mask. Each instance's class comes from the NOCS `*_meta.txt` (`inst class ...`
   lines, 1-based classes, 0 marking distractors) or HouseCat6D's `labels/*_label.pkl`
   (instance_ids, class_ids); their instances absent from the PNG are skipped, as fully
   occluded, but a file none of whose objects is in the PNG is an error; or from
   `--classes` (one per instance in increasing id order, or one for all), which wins where both
   exist.
 * A folder of binary mask PNGs: one instance per image file (any non-zero pixel), in file name
-  order; classes from `--classes`.
+  order; classes from `--classes`. A file with more than `MAX_BINARY_VALUES` values is refused.
 * A segmentation-results pickle (the NOCS / DPDN `results_*.pkl`): `pred_class_ids` (1-based),
   `pred_masks` (H, W, K) (DPDN's `pred_mask` accepted), `pred_scores`, `pred_bboxes`; read only
   through the restricted unpickler (`labels.load_dict`). Its `gt_*` keys, where present, are
@@ -74,7 +77,17 @@ def read_instances(
     return _instances(masks, ids, None, sources, None)
   instance_ids = images.load_mask(path)
   images.check_size(path, instance_ids, image_shape, rgb_path)
-  present = [int(i) for i in np.unique(instance_ids) if i != images.MASK_BACKGROUND]
+  values = np.unique(instance_ids)
+  _check_id_mask(path, values)
+  if meta is None and is_binary_mask(values):  # one object: the non-zero pixels
+    if classes is None:
+      raise ValueError(
+        f"--masks {path} is a single binary mask (values {values.tolist()}): pass --classes "
+        "NAME for its object (or a folder of binary masks, one per object, with --classes a,b)"
+      )
+    ids = _broadcast(classes, 1, f"binary mask {path} holds 1 object")
+    return _instances((instance_ids != 0)[None], ids, None, ("binary mask",), None)
+  present = [int(i) for i in values if i != images.MASK_BACKGROUND]
   if classes is not None:
     ids = _broadcast(classes, len(present), f"mask {path} holds instance ids {present}")
     chosen = present
@@ -97,6 +110,30 @@ def read_instances(
     )
   masks = np.stack([instance_ids == i for i in chosen]) if chosen else _no_masks(image_shape)
   return _instances(masks, ids, None, tuple(f"instance {i}" for i in chosen), None)
+
+
+# An id mask holds one value per object: NOCS and HouseCat6D scenes have a few dozen at most.
+# More distinct values (or values above 255, which 8-bit id PNGs cannot hold) are another kind
+# of image given as --masks: a colour photo, a depth PNG (one used to read as 301 instances).
+MAX_INSTANCE_IDS = 100
+# A binary mask file has 2 values; a few more are an anti-aliased edge. A photo has thousands.
+MAX_BINARY_VALUES = 16
+
+
+def is_binary_mask(values: np.ndarray) -> bool:
+  """Whether an id PNG's distinct values are those of a single binary mask: {0, 1} or {0, 255}
+  (NOCS ids start at 1 with 255 the background; a binary mask's 255 is the object)."""
+  found = set(np.asarray(values).tolist())
+  return len(found) == 2 and (found == {0, 1} or found == {0, 255})
+
+
+def _check_id_mask(path: str, values: np.ndarray) -> None:
+  if values.size and (values.max() > 255 or values.size > MAX_INSTANCE_IDS):
+    raise ValueError(
+      f"--masks {path} is not an instance mask: {values.size} distinct values up to "
+      f"{int(values.max())} (a depth or colour image?); an id mask holds one value per object "
+      f"({images.MASK_BACKGROUND} or 0 for none)"
+    )
 
 
 def _classes_by_instance(meta: str, num_classes: int) -> dict[int, int]:
@@ -174,6 +211,12 @@ def _read_binary_folder(
     if raw is None:
       raise ValueError(f"cannot decode mask image (corrupt or not an image): {path}")
     images.check_size(path, raw, image_shape, rgb_path)
+    distinct = np.unique(raw.reshape(-1, raw.shape[2]) if raw.ndim == 3 else raw, axis=0)
+    if len(distinct) > MAX_BINARY_VALUES:
+      raise ValueError(
+        f"--masks {path} is not a binary mask: {len(distinct)} distinct values (a colour or depth "
+        "image?); each file of a mask folder marks one object with non-zero pixels"
+      )
     masks.append(np.any(raw != 0, axis=-1) if raw.ndim == 3 else raw != 0)
   return np.stack(masks), tuple(names)
 
