@@ -5,6 +5,8 @@ python evaluate.py --workdir workdirs/synthetic [--config.data.root=data/other]
 
 # any folder of standard NOCS result pickles (ours or another method's)
 python evaluate.py --results path/to/results --out report_dir [--dataset housecat6d]
+# predict.py's pickles of the official images: the ground truth from the dataset root
+python evaluate.py --results predictions --gt data/NOCS
 
 The workdir's config.json is the run's whole config; `--config.a.b=V` overrides a field of it
 (e.g. another test set). Without --step the newest checkpoint that reads is used (a damaged
@@ -21,7 +23,7 @@ from sphere_jax import command_line
 
 USAGE = """\
 Evaluates a training workdir with the NOCS protocol, or scores a folder of result pickles.
-usage: python evaluate.py --workdir=DIR [--config.a.b=V] | --results=DIR [--out=DIR]"""
+usage: python evaluate.py --workdir=DIR [--config.a.b=V] | --results=DIR [--gt=ROOT] [--out=DIR]"""
 
 
 def define_flags(fv: flags.FlagValues, argv: list[str] | None = None) -> None:
@@ -42,6 +44,10 @@ def define_flags(fv: flags.FlagValues, argv: list[str] | None = None) -> None:
   flags.DEFINE_integer("max_images", None, "evaluate only the first N test images",
                        flag_values=fv)  # fmt: skip
   flags.DEFINE_integer("overlays", 4, "pose overlay images to draw", flag_values=fv)
+  flags.DEFINE_string(
+    "gt", None, "with --results: a dataset root whose labels (or official gts/ pickles) give "
+    "each result's ground truth, for pickles that carry none (predict.py's)", flag_values=fv,
+  )  # fmt: skip
   flags.DEFINE_bool(
     "ignore_manifest", False, "with --results: score the folder even where its manifest.json "
     "says it is incomplete or mixed", flag_values=fv,
@@ -71,10 +77,12 @@ def check_results_folder(results_dir: str, ignore_manifest: bool) -> None:
     )
 
 
-def score_results(results_dir: str, dataset: str, out_dir: str, name: str = "ours"):
+def score_results(
+  results_dir: str, dataset: str, out_dir: str, name: str = "ours", gt_root: str | None = None
+):
   from sphere_jax.eval import report, results_io
 
-  metrics = results_io.evaluate_folder(results_dir, dataset=dataset)
+  metrics = results_io.evaluate_folder(results_dir, dataset=dataset, gt_root=gt_root)
   # NOCS-protocol folders may be CAMERA25 or REAL275: only HouseCat6D's baseline is certain.
   baselines = report.PUBLISHED.get("housecat6d") if dataset == "housecat6d" else None
   masks = "gt" if dataset == "housecat6d" else None  # HouseCat6D's protocol: GT instance masks
@@ -152,14 +160,16 @@ def evaluate_from_flags(fv: flags.FlagValues) -> int:
 
   if fv.out and fv.out.endswith(".json"):  # --out is a folder for every command
     raise ValueError(f"--out={fv.out}: a folder, not a file (metrics.json goes under it)")
-  if fv.ignore_manifest and not fv.results:
-    raise ValueError("--ignore_manifest is for --results folders")
+  if (fv.ignore_manifest or fv.gt) and not fv.results:
+    raise ValueError("--ignore_manifest and --gt are for --results folders")
   if fv.results:
     if fv[command_line.OVERRIDES_FLAG].value:
       raise ValueError("--config.a.b=V overrides a workdir's config: --results takes none")
     out_dir = fv.out or fv.results
     check_results_folder(fv.results, fv.ignore_manifest)
-    _, files = score_results(fv.results, fv.dataset, out_dir)
+    if fv.gt and not os.path.isdir(fv.gt):
+      raise FileNotFoundError(f"--gt {fv.gt}: no such dataset root")
+    _, files = score_results(fv.results, fv.dataset, out_dir, gt_root=fv.gt)
     print(f"metrics written to {files.metrics_json}")
     return 0
   workdir = fv.workdir or fv.checkpoint

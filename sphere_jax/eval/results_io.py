@@ -15,15 +15,20 @@ from typing import Any
 
 import numpy as np
 
-from sphere_jax.eval import nocs_metrics, result_dicts
+from sphere_jax.eval import ground_truth, nocs_metrics, result_dicts
 from sphere_jax.io import safe_pickle
 
 
-def load_results(folder: str) -> list[dict[str, Any]]:
+def load_results(
+  folder: str, gt_root: str | None = None, dataset: str = "nocs"
+) -> list[dict[str, Any]]:
   """Reads every *.pkl under `folder` (recursively, sorted by path) as result dicts.
 
   A pickle may hold one dict or a list of dicts. Each dict gets "result_path" (for messages);
-  a missing gt_handle_visibility is filled with ones, as VI-Net's `evaluate` does.
+  a missing gt_handle_visibility is filled with ones, as VI-Net's `evaluate` does. `gt_root`:
+  each result's ground truth is replaced by its image's under that dataset root
+  (`ground_truth.attach`: the label files or the official gts pickles), for pickles of
+  predict.py or of another method that carry none.
   """
   paths = sorted(glob.glob(os.path.join(folder, "**", "*.pkl"), recursive=True))
   if not paths:
@@ -36,6 +41,11 @@ def load_results(folder: str) -> list[dict[str, Any]]:
       source = path if isinstance(loaded, dict) else f"{path}[{i}]"
       if not isinstance(item, dict):
         raise ValueError(f"{source}: holds {type(item).__name__}, want a result dict")
+      if gt_root is not None:
+        try:
+          item = ground_truth.attach(item, gt_root, dataset)
+        except ValueError as e:
+          raise ValueError(f"{source}: --gt: {e}") from None
       missing = [k for k in result_dicts.REQUIRED_KEYS if k not in item]
       if missing:
         raise ValueError(f"{source}: result lacks keys {missing}")
@@ -52,15 +62,19 @@ def load_results(folder: str) -> list[dict[str, Any]]:
   return results
 
 
-def evaluate_folder(folder: str, dataset: str = "nocs", **kwargs: Any) -> nocs_metrics.NocsMetrics:
+def evaluate_folder(
+  folder: str, dataset: str = "nocs", gt_root: str | None = None, **kwargs: Any
+) -> nocs_metrics.NocsMetrics:
   """load_results + compute_metrics with the class list and symmetry rules of `dataset`.
 
-  dataset: "nocs" (CAMERA25 / REAL275) or "housecat6d"; kwargs go to compute_metrics.
+  dataset: "nocs" (CAMERA25 / REAL275) or "housecat6d"; gt_root: see load_results; kwargs go
+  to compute_metrics.
   """
   if dataset not in nocs_metrics.PROTOCOLS:
     raise ValueError(f"dataset {dataset!r} not in {sorted(nocs_metrics.PROTOCOLS)}")
   protocol = nocs_metrics.PROTOCOLS[dataset]
   kwargs.setdefault("handle_mug", protocol.handle_mug)
+  results = load_results(folder, gt_root, dataset)
   return nocs_metrics.compute_metrics(
-    load_results(folder), protocol.class_names, protocol.symmetric_names, **kwargs
+    results, protocol.class_names, protocol.symmetric_names, **kwargs
   )
