@@ -137,36 +137,55 @@ def define_flags(fv: flags.FlagValues, argv: list[str] | None = None) -> None:
   flags.DEFINE_integer("top", 25, "rows printed", 1, flag_values=fv)
 
 
-def profile(fv: flags.FlagValues) -> int:
-  config = fv.config.copy_and_resolve_references()
+def scoped_step(config, batch: int):
+  """(the train step compiled with the SCOPED modules' named scopes, a state, a batch)."""
+  config = config.copy_and_resolve_references()
   config.model.dinov2.allow_random = True  # timing only
-  batch = fv.batch or config.train.batch_size
   model = state_lib.build_model(config)
   model_def, state, optimizer = state_lib.create_train_state(config, model)
   data = jax.device_put(fake_batch(config, batch))
   with named_scopes():
     compiled = step_lib.make_train_step(model_def, optimizer, config).lower(state, data).compile()
+  return compiled, state, data
+
+
+def program_scopes(compiled) -> set[str]:
+  """The scopes the compiled program's ops carry in their metadata: what the profile can
+  attribute, whatever a trace happens to catch on a loaded machine."""
+  return {scope_of(op_name) for op_name, _ in op_table(compiled.as_text()).values()}
+
+
+def report(compiled, state, data, steps: int, top: int, label: str) -> bool:
+  """Runs `steps` profiled steps (after 3 warm-up ones) and prints the table; whether the
+  loss stayed finite."""
   for _ in range(3):
     state, metrics = compiled(state, data)
   jax.block_until_ready(metrics)
   with tempfile.TemporaryDirectory() as trace_dir:
     start = time.perf_counter()
     with jax.profiler.trace(trace_dir):
-      for _ in range(fv.steps):
+      for _ in range(steps):
         state, metrics = compiled(state, data)
       jax.block_until_ready(metrics)
-    step_ms = (time.perf_counter() - start) / fv.steps * 1e3
+    step_ms = (time.perf_counter() - start) / steps * 1e3
     totals = thunk_times(trace_dir)
-  rows = group(totals, op_table(compiled.as_text()), fv.steps, fv.top)
-  total = sum(totals.values()) / fv.steps / 1e6
-  print(f"{fv['config'].config_filename}, batch {batch}: {step_ms:.0f} ms per step (profiled), "
+  rows = group(totals, op_table(compiled.as_text()), steps, top)
+  total = sum(totals.values()) / steps / 1e6
+  print(f"{label}: {step_ms:.0f} ms per step (profiled), "
         f"{total:.0f} ms of XLA ops per step over all threads; load {os.getloadavg()}")  # fmt: skip
   print("| ms / step | share | module (fwd / bwd) | costliest ops (output shape: ms) |")
   print("|---:|---:|---|---|")
   for r in rows:
     worst = ", ".join(f"{n} {s[:32]}: {ms:.1f}" for n, s, ms in r["worst"])
-    print(f"| {r['ms']:.1f} | {100 * r['ms'] / total:.1f}% | {r['scope']} | {worst} |")
-  return 0 if np.isfinite(float(metrics["loss"])) else 1
+    print(f"| {r['ms']:.1f} | {100 * r['ms'] / max(total, 1e-9):.1f}% | {r['scope']} | {worst} |")
+  return bool(np.isfinite(float(metrics["loss"])))
+
+
+def profile(fv: flags.FlagValues) -> int:
+  batch = fv.batch or fv.config.train.batch_size
+  compiled, state, data = scoped_step(fv.config, batch)
+  label = f"{fv['config'].config_filename}, batch {batch}"
+  return 0 if report(compiled, state, data, fv.steps, fv.top, label) else 1
 
 
 def main(argv: list[str] | None = None) -> int:
