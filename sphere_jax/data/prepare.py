@@ -44,6 +44,7 @@ from sphere_jax import progress as progress_lib
 from sphere_jax.data import label_fit
 from sphere_jax.data.formats import images, nocs
 from sphere_jax.data.skips import SkipLog
+from sphere_jax.geometry import camera
 from sphere_jax.io import atomic_write, safe_pickle
 
 SPLITS = {
@@ -134,12 +135,6 @@ def image_list(root: str, source: str, split: str) -> list[str]:
   return entries
 
 
-def _backproject(pixels: np.ndarray, z: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
-  """(N, 3) camera-frame points of (N, 2) (row, col) pixels at depths (N,)."""
-  fx, fy, cx, cy = intrinsics
-  return np.stack([(pixels[:, 1] - cx) * z / fx, (pixels[:, 0] - cy) * z / fy, z], -1)
-
-
 class _Task(NamedTuple):
   root: str
   source: str
@@ -199,7 +194,8 @@ def annotate_image(task: _Task) -> tuple[nocs.NocsLabel | None, list[tuple[str, 
         scale = metric_scale
       else:
         pixels = np.argwhere(valid)
-        points = _backproject(pixels, depth[valid].astype(np.float64), intrinsics)
+        z = depth[valid].astype(np.float64)
+        points = camera.backproject(pixels[:, 0], pixels[:, 1], z, intrinsics)
         nocs_points = np.clip(coord[valid], 0.0, 1.0) - 0.5
         scale, rotation, translation, _ = label_fit.ransac_umeyama(nocs_points, points, rng)
     except (ValueError, cv2.error) as e:

@@ -10,7 +10,7 @@ This is the per-instance step that training and inference share (docs/decisions.
    replacement otherwise (VI-Net `provider/dataset.py`: `len(choose) <= sample_num` draws with
    replacement).
 4. Each is back-projected in metres, OpenCV camera frame: x = (u - cx) z / fx,
-   y = (v - cy) z / fy, z = depth (u = column, v = row).
+   y = (v - cy) z / fy, z = depth (u = column, v = row): `geometry.camera.backproject`.
 5. Its colour is the image pixel / 255, and its pixel index is remapped from the window into the
    S x S resized crop (docs/conventions.md#dinov2): floor(row S / w) S + floor(col S / w),
    row/col relative to the window, w = the window side. We evaluate the floor exactly in
@@ -25,6 +25,7 @@ import numpy as np
 
 from sphere_jax.data.skips import SkipLog
 from sphere_jax.data.types import InstanceRecord, Sample
+from sphere_jax.geometry import camera
 
 # The test protocol keeps an instance when mask AND valid depth has more than this many pixels
 # (VI-Net / AG-Pose `TestDataset`: `np.sum(mask) > 16`). We apply it in training too.
@@ -163,9 +164,8 @@ def sample_instance(
   rows, cols = choose // side, choose % side  # relative to the window
   v, u = rows + rmin, cols + cmin  # image row / column
 
-  fx, fy, cx, cy = (float(c) for c in record.intrinsics)
   z = record.depth[v, u].astype(np.float64)
-  points = np.stack([(u - cx) * z / fx, (v - cy) * z / fy, z], axis=-1).astype(np.float32)
+  points = camera.backproject(v, u, z, record.intrinsics).astype(np.float32)
   rgb = record.rgb[v, u].astype(np.float32) / 255.0
 
   crop = np.ascontiguousarray(record.rgb[rmin:rmax, cmin:cmax])

@@ -24,6 +24,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
+from sphere_jax.geometry import camera as geometry_camera
 from sphere_jax.synthetic import raster
 
 DIFFICULTIES = ("standard", "hard")
@@ -76,7 +77,7 @@ def _grazing_cos(depth: np.ndarray, camera: raster.Camera, step: int = 3) -> np.
   """
   h, w = depth.shape
   v, u = np.mgrid[0:h, 0:w]
-  rays = np.stack([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, np.ones((h, w))], -1)
+  rays = geometry_camera.backproject(v, u, 1.0, (camera.fx, camera.fy, camera.cx, camera.cy))
   points = depth[..., None] * rays
   pad = np.pad(points, ((step, step), (step, step), (0, 0)), mode="edge")
   dx = pad[step:-step, 2 * step :] - pad[step:-step, : -2 * step]

@@ -16,6 +16,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from sphere_jax.geometry import camera as geometry_camera
+
 _EPS = 1e-7  # barycentric tolerance: a hair of overlap along shared edges instead of cracks
 _NEAR = 0.01  # metres; triangles with a vertex nearer than this are dropped
 
@@ -42,8 +44,8 @@ def pixel_rays(camera: Camera, dtype=np.float64) -> np.ndarray:
   """(H * W, 3) read-only rays ((u - cx) / fx, (v - cy) / fy, 1), row-major; z = 1 so that a
   depth z gives the camera-frame point z * ray."""
   v, u = np.mgrid[0 : camera.height, 0 : camera.width].astype(np.float64)
-  rays = np.stack([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, np.ones_like(u)], -1)
-  rays = rays.reshape(-1, 3).astype(dtype)
+  k = (camera.fx, camera.fy, camera.cx, camera.cy)
+  rays = geometry_camera.backproject(v, u, 1.0, k).reshape(-1, 3).astype(dtype)
   rays.setflags(write=False)
   return rays
 
