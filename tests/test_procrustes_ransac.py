@@ -178,3 +178,31 @@ def test_ransac_with_one_non_finite_pair_is_ransac_without_it(j, seed, bad, wher
   np.testing.assert_allclose(res.rotation, expected.rotation, atol=1e-5)
   np.testing.assert_array_equal(np.delete(res.inliers, j), expected.inliers)
   assert not res.inliers[j]
+
+
+def test_inlier_threshold_auto_is_a_tenth_of_the_diameter_by_hand():
+  """NOCS estimateSimilarityTransform: 2 x the largest distance to the centroid, / 10; only
+  the valid points count (RANSAC passes the finite pairs; the others hold placeholders)."""
+  src = jnp.asarray([[1.0, 0, 0], [-1.0, 0, 0], [0, 3.0, 0], [0, -3.0, 0]])
+  assert float(procrustes.inlier_threshold_auto(src)) == pytest.approx(0.6)  # 2 * 3 / 10
+  only_x = jnp.asarray([True, True, False, False])
+  assert float(procrustes.inlier_threshold_auto(src, only_x)) == pytest.approx(0.2)
+  # A mask that moves the centroid to (0.5, 1.5, 0): the largest distance is sqrt(2.5).
+  shifted = jnp.asarray([True, False, True, False])
+  assert float(procrustes.inlier_threshold_auto(src, shifted)) == pytest.approx(
+    2 * np.sqrt(2.5) / 10, rel=1e-6
+  )
+  assert float(procrustes.inlier_threshold_auto(src, jnp.zeros(4, bool))) == 0.0
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 10_000), n=st.integers(3, 40))
+def test_inlier_threshold_auto_matches_numpy_for_any_masked_cloud(seed, n):
+  rng = np.random.default_rng(seed)
+  src = rng.normal(size=(n, 3)) * rng.uniform(0.1, 5, 3) + rng.normal(size=3)
+  valid = rng.random(n) < 0.7
+  valid[0] = True
+  kept = src[valid]
+  want = 2 * np.linalg.norm(kept - kept.mean(0), axis=1).max() / 10
+  got = procrustes.inlier_threshold_auto(jnp.asarray(src, jnp.float32), jnp.asarray(valid))
+  np.testing.assert_allclose(float(got), want, rtol=1e-5)
