@@ -33,8 +33,9 @@ def test_backprojection_is_the_inverse_camera_matrix_times_depth(name):
   rng = np.random.default_rng(0)
   rows, cols = rng.integers(0, 480, 50), rng.integers(0, 640, 50)
   z = rng.uniform(0.3, 3.0, 50)
-  got = camera.backproject(rows, cols, z, k)
-  np.testing.assert_allclose(got, _oracle(rows, cols, z, k), rtol=1e-12, atol=1e-12)
+  got = camera.backproject(rows, cols, z.astype(np.float32), k)
+  assert got.dtype == np.float64  # float32 depth (the readers') is back-projected in float64
+  np.testing.assert_allclose(got, _oracle(rows, cols, z.astype(np.float32), k), rtol=1e-12)
   # And back: each point projects onto its own pixel.
   fx, fy, cx, cy = k
   np.testing.assert_allclose(fx * got[:, 0] / got[:, 2] + cx, cols, atol=1e-9)
