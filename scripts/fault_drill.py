@@ -1,6 +1,7 @@
 """Replays, on a tiny generated synthetic set, the faults a new user met, and tabulates the outcome.
 
   python scripts/fault_drill.py [--keep DIR]       # CPU, a few minutes; exit 0 iff all handled
+  DRILL_ONLY=12,16 python scripts/fault_drill.py   # those rows alone (after the tiny run)
 
 Every fault is driven through a public entry point (train.py, evaluate.py,
 `python -m sphere_jax.cli.build_records`, Predictor, the readers, RANSAC) on a copy of a tiny
@@ -25,6 +26,7 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
 from fault_cases import FaultCases, message_lines  # noqa: E402  (scripts/, beside this file)
+from fault_cases_inputs import InputFaultCases  # noqa: E402
 
 # The tests' tiny setup (the `size=tiny` variant: seconds to compile on a 2-core CPU) on the
 # drill's own generated data.
@@ -57,7 +59,7 @@ if __name__ == "__main__":  # grain's spawned workers import this file too: noth
 '''
 
 
-class Drill(FaultCases):
+class Drill(FaultCases, InputFaultCases):
   """The harness: a tiny trained workdir, subprocess helpers, the outcome table."""
 
   def __init__(self, tmp: str):
@@ -174,7 +176,22 @@ def main():
       ("9. readers: lengths, boxes, K, ids", drill.readers),
       ("10. non-finite loss step number", drill.non_finite),
       ("11. bad enum in the config", drill.bad_config),
+      # The second pass (issue 23): every fault it names.
+      ("12. memory-unsafe pickles (child process)", drill.memory_pickles),
+      ("13. second train.py + SIGTERM", drill.second_run_and_sigterm),
+      ("14. Ctrl-C of train.py", drill.ctrl_c),
+      ("15. --resume: no / odd config.json", drill.resume_config),
+      ("16. depth in the wrong unit", drill.depth_units),
+      ("17. result folders cut short / mixed", drill.result_folders),
+      ("18. damaged .jaxexport, full disk", drill.damaged_export),
+      ("19. SIGTERM of a study", drill.study_interrupt),
+      ("20. real-camera inputs", drill.camera_inputs),
+      ("21. prepare: no object model", drill.prepare_names_files),
+      ("22. HouseCat6D labels, nested scenes", drill.housecat_labels),
     ]
+    only = os.environ.get("DRILL_ONLY")  # e.g. DRILL_ONLY=12,13: replay those rows alone
+    if only:
+      cases = [c for c in cases if c[0].split(".")[0] in only.split(",")]
     for fault, fn in cases:
       drill.case(fault, fn)
   finally:

@@ -73,11 +73,12 @@ def slow_batches(after: int, seconds: float = 2.0) -> None:
 MODES: dict[str, Callable[[], None]] = {
   "fail_writes": break_writes,
   "poison": lambda: poison_batch(4),
+  "slow": lambda: slow_batches(0, 60.0),  # every batch waits a minute: a window to signal in
 }
 
 
 def inject(mode: str) -> None:
-  """Injects the fault `mode` ('fail_writes' | 'poison'); ValueError naming the modes."""
+  """Injects the fault `mode` ('fail_writes' | 'poison' | 'slow'); ValueError naming the modes."""
   if mode not in MODES:
     raise ValueError(f"unknown fault {mode!r}; choose one of {', '.join(MODES)}")
   MODES[mode]()
