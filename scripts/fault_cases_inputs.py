@@ -1,4 +1,4 @@
-"""The second safety pass's faults (issue 23), for `scripts/fault_drill.py`: memory-unsafe
+"""The second safety pass's faults, for `scripts/fault_drill.py`: memory-unsafe
 pickles, two runs in one workdir, interrupts, depth units, result folders, damaged models, a
 real-camera user's inputs, HouseCat6D labels. Mixed into the drill's `Drill` like
 `fault_cases.FaultCases`; every case drives a public entry point and calls `self.record`.
@@ -137,23 +137,26 @@ class InputFaultCases:
     os.makedirs(folder)
     metres = os.path.join(folder, "metres.npy")
     np.save(metres, (mm / 1000).astype(np.float32))
-    far = os.path.join(folder, "far_depth.png")  # the issue's capture: objects at ~1.08 m
+    # The RealSense capture the faults were met on: its objects at 0.9 m (read at 1e-4 m per
+    # unit: 9 cm) and 1.08 m (at 0.01 m per unit: 10.8 m); the tiny set's scaled to those.
     ids = cv2.imread(src + "_mask.png", cv2.IMREAD_UNCHANGED)[..., 2]
     median = np.median(mm[(ids != 255) & (mm > 0)])
+    near, far = os.path.join(folder, "near_depth.png"), os.path.join(folder, "far_depth.png")
+    cv2.imwrite(near, np.clip(mm * 900 / median, 0, 65535).astype(np.uint16))
     cv2.imwrite(far, np.clip(mm * 1080 / median, 0, 65535).astype(np.uint16))
     photo = os.path.join(folder, "photo.png")
     rgba = cv2.imread(src + "_color.png")
     cv2.imwrite(photo, np.dstack([rgba, np.full(rgba.shape[:2], 255, np.uint8)]))
     cases = [("metres read as mm", metres, "0.001", "nearer than 0.1"),
-             ("mm at 1e-4 m", src + "_depth.png", "0.0001", "nearer than 0.1"),
+             ("mm at 1e-4 m (objects at 0.9 m)", near, "0.0001", "nearer than 0.1"),
              ("mm at 0.01 m (objects at 1.08 m)", far, "0.01", "farther than 10.0"),
              ("a 4-channel photo", photo, "0.001", "a colour image, not depth")]  # fmt: skip
     bad = []
-    for name, depth, scale, word in cases:
+    for i, (name, depth, scale, word) in enumerate(cases):
       done = self.run(os.path.join(REPO, "predict.py"), "--workdir", self.workdir, "--rgb",
                       src + "_color.png", "--depth", depth, "--masks", src + "_mask.png",
                       "--intrinsics", "camera", "--depth_scale", scale, "--out",
-                      os.path.join(folder, "out"), timeout=300)  # fmt: skip
+                      os.path.join(folder, f"out{i}"), timeout=300)  # fmt: skip
       ok = done.returncode == 1 and word in done.stderr and depth in done.stderr
       ok &= ("--depth_scale" in done.stderr or "photo" in name) and self.short(done)
       if not ok:

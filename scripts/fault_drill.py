@@ -176,7 +176,7 @@ def main():
       ("9. readers: lengths, boxes, K, ids", drill.readers),
       ("10. non-finite loss step number", drill.non_finite),
       ("11. bad enum in the config", drill.bad_config),
-      # The second pass (issue 23): every fault it names.
+      # The second safety pass: every fault it names (scripts/fault_cases_inputs.py).
       ("12. memory-unsafe pickles (child process)", drill.memory_pickles),
       ("13. second train.py + SIGTERM", drill.second_run_and_sigterm),
       ("14. Ctrl-C of train.py", drill.ctrl_c),
