@@ -314,14 +314,22 @@ class FaultCases:
              and not os.path.exists(workdir) and not os.path.exists(os.path.join(self.tmp, "data"))
              and self.short(done, 2))  # fmt: skip
     missed = []
-    for key in config_lib.CHOICES:
+    registered = config_lib.extensions.REGISTRY_FIELDS  # names a fork may register: checked
+    for key in config_lib.CHOICES:  # where they are used (check_registered), the others here
       c = config_lib.default_config().to_dict()
       node = c
       *parents, leaf = key.split(".")
       for part in parents:
         node = node[part]
       node[leaf] = "no_such_value"
-      if not any(p.startswith(f"{key}=") for p in config_lib.config_problems(c)):
+      if key in registered:
+        try:
+          config_lib.check_registered(c, (key,))
+          missed.append(key)
+        except ValueError as e:
+          if f"{key}='no_such_value'" not in str(e):
+            missed.append(key)
+      elif not any(p.startswith(f"{key}=") for p in config_lib.config_problems(c)):
         missed.append(key)
     self.record(fault, f"{self.last(done)} ({seconds:.0f} s, no workdir); every enum checked"
                 + (f", missed {missed}" if missed else ""), clear and not missed)  # fmt: skip
