@@ -353,9 +353,13 @@ class InputFaultCases:
     loop._report_labels(workdir, source.bad_labels, source.repaired)
     listed = open_or_empty(os.path.join(workdir, "skipped_labels.txt")).count("\n")
     ok = all_named and len(source) == 2 and listed == 3 and len(source.repaired) == 1
-    self.record(fault, f"3 bad labels named at once: {all_named}; --skip_bad_labels: "
-                f"{len(source)} instances kept (nested scene1-10/ read), {listed} listed in "
-                f"skipped_labels.txt, {len(source.repaired)} rotation re-orthonormalised", ok)
+    self.record(
+      fault,
+      f"3 bad labels named at once: {all_named}; --skip_bad_labels: "
+      f"{len(source)} instances kept (nested scene1-10/ read), {listed} listed in "
+      f"skipped_labels.txt, {len(source.repaired)} rotation re-orthonormalised",
+      ok,
+    )
 
 
 def open_or_empty(path: str) -> str:
@@ -364,4 +368,3 @@ def open_or_empty(path: str) -> str:
       return f.read()
   except OSError:
     return ""
-

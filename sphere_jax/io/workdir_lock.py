@@ -123,9 +123,14 @@ def acquire(folder: str, name: str, *, what: str, remove: bool = False) -> Workd
       holder = _read_holder(fd)
       os.close(fd)
       who = describe(holder)
-      if holder.get("pid") and not _alive(holder["pid"]) and holder.get("host") in (
-        None,
-        socket.gethostname(),
+      if (
+        holder.get("pid")
+        and not _alive(holder["pid"])
+        and holder.get("host")
+        in (
+          None,
+          socket.gethostname(),
+        )
       ):
         who = f"a process started by {who}, which has exited (a run it left behind?)"
       raise WorkdirInUse(
