@@ -125,6 +125,7 @@ def test_dtypes_empty_and_validation():
   assert cell_feats.dtype == jnp.bfloat16
   cell_feats, occupied = project_to_cells(np.zeros((0, 3)), np.zeros((0, C)), np.zeros(0, int), 7)
   assert cell_feats.shape == (7, C) and not occupied.any() and not cell_feats.any()
+  assert occupied.dtype == jnp.bool_ and occupied.shape == (7,)  # as with points (a mask)
   for bad in (0, 24.0, True):
     with pytest.raises(ValueError, match="num_cells"):
       project_to_cells(points, feats, ids, num_cells=bad)
