@@ -1,6 +1,7 @@
 """Tests of sphere_jax/inference/predictor.py: checkpoint loading, predict(), the pose plumbing."""
 
 import itertools
+import json
 import os
 
 import jax.numpy as jnp
@@ -240,7 +241,10 @@ def test_evaluate_workdir_writes_results_report_and_overlays(base, tmp_path):
   files = evaluate.evaluate_workdir(workdir, None, out, None, None, 2)
   source = datasets.test_source(inference.Predictor.from_checkpoint(workdir).config)
   names = sorted(os.listdir(os.path.join(out, "results")))
+  assert names.pop(names.index("manifest.json")) == "manifest.json"  # the folder's own list
   assert names == sorted(source[i].name for i in range(len(source)))
+  with open(os.path.join(out, "results", "manifest.json")) as f:
+    assert json.load(f)["files"] == names  # complete, every image listed
   with open(os.path.join(out, "results", names[0]), "rb") as f:
     result = pickle.load(f)
   image = source[[source[i].name for i in range(len(source))].index(names[0])]
