@@ -37,3 +37,15 @@ def test_greedy_pose_match_inclusive_thresholds_and_order():
   assert pred[0, 0].tolist() == [1, 0]  # pred 0 takes its closest GT 1, pred 1 takes GT 0
   assert pred[1, 0].tolist() == [1, -1]  # 4.99 degrees: 5.0 no longer counts
   assert gt[0, 0].tolist() == [1, 0]
+
+
+def test_greedy_pose_match_takes_a_gt_once_even_from_prediction_0():
+  """Prediction 0 takes the only GT; prediction 1, as close, finds it taken (-1 marks a free
+  GT; the first prediction's index 0 must not read as free). 17 tied errors: the lower GT
+  index wins a tie, whatever the sort (a stable one: NumPy's quicksort is not, past 16)."""
+  pred, gt = greedy_pose_match(np.array([[[1.0, 1.0]], [[1.0, 1.0]]]), [5.0], [5.0])
+  assert pred[0, 0].tolist() == [0, -1] and gt[0, 0].tolist() == [0]
+  tied = np.tile([[[3.0, 2.0]]], (2, 20, 1))
+  tied[:, :3] = [4.0, 2.0]  # the first 3 GTs are worse; the 17 after them tie
+  pred, gt = greedy_pose_match(tied, [5.0], [5.0])
+  assert pred[0, 0].tolist() == [3, 4]  # in index order: GT 3, then the next free, GT 4
