@@ -122,6 +122,8 @@ UNINITIALISED = {
                          p4=b"\x80\x04\x8c\x05numpy\x8c\x07ndarray\x93M\x00\x10\x85\x85\x81."),
                      "numpy.ndarray(...)", 2),
   "frombuffer_short": (from_buffer(b"A" * 8, F8, (1000,)), "numpy.core.numeric._frombuffer", 0),
+  "negative_shape": (from_buffer(b"A" * 8, F8, (-1, -1)), "shape (-1, -1) is not a tuple", 0),
+  "not_a_type_string": (Reduce(np.dtype, ("q9", False, True)), "not a NumPy type string", 0),
   "build_short": (rebuilt((1000,), F8, b"A" * 8), "numpy.ndarray state", 0),
   "build_object_list": (rebuilt((2,), F8, [1.0, 2.0]), "numpy.ndarray state", 0),
   "scalar_short": (Reduce(multiarray.scalar, (F8, b"A")), "numpy.core.multiarray.scalar", 0),

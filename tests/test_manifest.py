@@ -30,6 +30,7 @@ def test_a_finished_folder_checks_clean_and_every_mismatch_is_named(tmp_path):
   _pickles(folder, names[3:])
   manifest.finish(folder, record, names)
   assert manifest.check_folder(folder).problems == []
+  assert manifest.read(folder)["planned"] == 5 and "finished" in manifest.read(folder)
   os.remove(os.path.join(folder, "results_0001.pkl"))
   _pickles(folder, ["results_0040.pkl", "results_0041.pkl"])  # a longer earlier run's
   assert manifest.check_folder(folder).problems == [
@@ -70,3 +71,14 @@ def test_evaluate_results_refuses_an_incomplete_folder_unless_told(tmp_path):
   with warnings.catch_warnings():
     warnings.simplefilter("error")
     evaluate.check_results_folder(folder, ignore_manifest=False)
+
+
+def test_a_manifest_that_does_not_read_is_named(tmp_path):
+  folder = str(tmp_path / "r")
+  _pickles(folder, ["results_0000.pkl"])
+  for text in ("[1, 2]", "{cut short"):  # JSON, but not an object; not JSON
+    with open(os.path.join(folder, manifest.MANIFEST), "w") as f:
+      f.write(text)
+    assert manifest.read(folder) is None
+    check = manifest.check_folder(folder)
+    assert check.problems == [f"{os.path.join(folder, manifest.MANIFEST)} does not read as a manifest"]

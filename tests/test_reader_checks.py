@@ -163,6 +163,7 @@ def _result(n: int = 2) -> dict:
     (lambda r: r["pred_RTs"][1, :3, 0].__imul__(1.5), r"pred_RTs \(3x3 block.* instance 1"),
     (lambda r: r.update(image_path=[1, 2]), r"field 'image_path' is a list, expected a path"),
     (lambda r: r.update(gt_scales=np.array([["a"] * 3] * 2)), r"gt_scales must be numbers"),
+    (lambda r: r.update(pred_bboxes=np.array([["a"] * 4] * 2)), r"pred_bboxes must be numbers"),
   ],
 )
 def test_results_files_with_shifted_ids_string_scores_or_bad_poses_name_file_and_field(

@@ -15,6 +15,8 @@ def test_bad_input_errors():
     nm.compute_metrics([bad], CLASSES)
   with pytest.raises(ValueError, match="not in 0..6"):
     nm.compute_metrics([dict(good, gt_class_ids=np.array([7]))], CLASSES)
+  # In memory, 0 (NOCS's background id) is a valid id: 0..C, both ends included.
+  assert validate_result(dict(good, gt_class_ids=np.array([0])), "r", 6).gt_class_ids[0] == 0
 
 
 def test_validate_result_marks_vinet_no_pose_rts_and_converts():
