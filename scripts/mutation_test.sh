@@ -20,6 +20,9 @@ WORK=${WORK:-/tmp/sphere_jax_mutation}
 SAMPLE=${SAMPLE:-25}
 BUDGET_S=${BUDGET_S:-400}
 PY=${PY:-$REPO/.venv/bin/python}
+# mutmut's per-mutant timeout: this times a clean run of the covering tests (15: mutmut's
+# default). JAX recompiles a mutated function from scratch, so jitted modules need more.
+TIMEOUT_MULTIPLIER=${TIMEOUT_MULTIPLIER:-15}
 
 # module (under sphere_jax/) -> its own tests
 declare -A TESTS=(
@@ -68,6 +71,7 @@ for module in "${MODULES[@]}"; do
     echo 'process_isolation = "forkserver"'
     echo 'forkserver_warmup = "none"'
     echo 'use_git_change_detection = false'
+    echo "timeout_multiplier = $TIMEOUT_MULTIPLIER"
   } >> "$ws/pyproject.toml"
   echo "== $module (tests: $tests)"
   (

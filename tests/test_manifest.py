@@ -80,5 +80,5 @@ def test_a_manifest_that_does_not_read_is_named(tmp_path):
     with open(os.path.join(folder, manifest.MANIFEST), "w") as f:
       f.write(text)
     assert manifest.read(folder) is None
-    check = manifest.check_folder(folder)
-    assert check.problems == [f"{os.path.join(folder, manifest.MANIFEST)} does not read as a manifest"]
+    where = os.path.join(folder, manifest.MANIFEST)
+    assert manifest.check_folder(folder).problems == [f"{where} does not read as a manifest"]
