@@ -164,6 +164,7 @@ def _result(n: int = 2) -> dict:
     (lambda r: r.update(image_path=[1, 2]), r"field 'image_path' is a list, expected a path"),
     (lambda r: r.update(gt_scales=np.array([["a"] * 3] * 2)), r"gt_scales must be numbers"),
     (lambda r: r.update(pred_bboxes=np.array([["a"] * 4] * 2)), r"pred_bboxes must be numbers"),
+    (lambda r: r.update(pred_RTs=np.full((2, 4, 4), "a")), r"pred_RTs must be numbers"),
   ],
 )
 def test_results_files_with_shifted_ids_string_scores_or_bad_poses_name_file_and_field(
