@@ -92,7 +92,7 @@ EOF
     echo "   $total mutants sampled"
     # shellcheck disable=SC2046
     nice -n 10 timeout "$BUDGET_S" "$PY" -m mutmut run --max-children 1 $(cat sample.txt) > run.log 2>&1
-    "$PY" -m mutmut results --all true 2>/dev/null | grep -F -f sample.txt > "$WORK/${name%.py}.results" || true
+    "$PY" -m mutmut results --all true 2>/dev/null | grep -wF -f sample.txt > "$WORK/${name%.py}.results" || true
   )
   results="$WORK/${name%.py}.results"
   count() { grep -c ": $1\$" "$results" 2>/dev/null || true; }

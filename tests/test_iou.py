@@ -87,3 +87,19 @@ def test_corrected_iou_pairs_match_oracle():
         )
       )
       assert got[i, j] == want
+
+
+def test_the_symmetry_sweep_rotations_and_homogeneous_division_by_hand():
+  """The y-rotations of the symmetric-IoU sweep (NOCS: 2 pi k / n about y) and the reference's
+  transform_coordinates, which divides by w (tested with w = 2)."""
+  from sphere_jax.eval import iou as iou_lib
+
+  rots = iou_lib._y_rotations(4)  # 0, 90, 180, 270 degrees about y
+  assert rots.shape == (4, 4, 4)
+  quarter = np.array([[0.0, 0, 1, 0], [0, 1, 0, 0], [-1, 0, 0, 0], [0, 0, 0, 1]])
+  np.testing.assert_allclose(rots[0], np.eye(4), atol=1e-12)
+  np.testing.assert_allclose(rots[1], quarter, atol=1e-12)  # x -> -z, z -> x
+  np.testing.assert_allclose(rots[2], quarter @ quarter, atol=1e-12)
+  points = np.array([[1.0, 2.0], [0.0, -4.0], [3.0, 6.0]])  # (3, P)
+  rt = np.diag([1.0, 1.0, 1.0, 2.0])
+  np.testing.assert_allclose(iou_lib.transform_points(points, rt), points / 2)
