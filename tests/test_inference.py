@@ -1,6 +1,7 @@
 """Tests of sphere_jax/inference/predictor.py: checkpoint loading, predict(), the pose plumbing."""
 
 import itertools
+import json
 import os
 
 import jax.numpy as jnp
@@ -177,8 +178,20 @@ def test_predict_millimetre_and_non_finite_depth(base, monkeypatch):
   metres = predictor.predict(rgb, depth, **args)
   # Raw uint16 millimetres: refused, or scaled by depth_scale to the same poses.
   millimetres = np.round(depth * 1000).astype(np.uint16)
-  with pytest.raises(ValueError, match="depth looks like millimetres.*depth_scale=0.001"):
+  with pytest.raises(ValueError, match=r"depth \* depth_scale \(1\): the masked objects lie "
+                     r"6\d\d m away \(median\), farther than 10\.0 m: is depth_scale"):
     predictor.predict(rgb, millimetres, **args)
+  # Other wrong units: metres read as millimetres, millimetres at 1e-4 m (objects at 6 cm) or
+  # 0.02 m per unit (at 13 m), a -z depth. Each is refused naming depth_scale, none posed (a
+  # unit error that keeps the objects within 0.1..10 m cannot be told by plausibility).
+  for stored, scale, why in (
+    (depth, 0.001, r"0\.000\d+ m away \(median\), nearer than 0\.1 m"),
+    (millimetres, 1e-4, r"0\.06\d+ m away \(median\), nearer than 0\.1 m"),
+    (millimetres, 0.02, r"12\.\d m away \(median\), farther than 10\.0 m"),
+    (-depth, 1.0, r"negative \(the objects would be behind the camera"),
+  ):
+    with pytest.raises(ValueError, match=rf"depth_scale \({scale:g}\): .*{why}.*is depth_scale"):
+      predictor.predict(rgb, stored, depth_scale=scale, **args)
   scaled = predictor.predict(rgb, millimetres, depth_scale=0.001, **args)
   for a, b in zip(metres, scaled):
     np.testing.assert_allclose(a.translation, b.translation, rtol=1e-5)
@@ -226,7 +239,10 @@ def test_evaluate_workdir_writes_results_report_and_overlays(base, tmp_path):
   files = evaluate.evaluate_workdir(workdir, None, out, None, None, 2)
   source = datasets.test_source(inference.Predictor.from_checkpoint(workdir).config)
   names = sorted(os.listdir(os.path.join(out, "results")))
+  assert names.pop(names.index("manifest.json")) == "manifest.json"  # the folder's own list
   assert names == sorted(source[i].name for i in range(len(source)))
+  with open(os.path.join(out, "results", "manifest.json")) as f:
+    assert json.load(f)["files"] == names  # complete, every image listed
   with open(os.path.join(out, "results", names[0]), "rb") as f:
     result = pickle.load(f)
   image = source[[source[i].name for i in range(len(source))].index(names[0])]

@@ -9,6 +9,7 @@ The fixture itself is tests/nocs_fixture.py.
 
 import os
 import pickle
+import re
 import shutil
 
 import cv2
@@ -276,6 +277,33 @@ def test_load_depth_decodes_three_channels(tmp_path):
   )
 
 
+def test_a_colour_image_is_never_read_as_encoded_depth(tmp_path):
+  photo = np.random.default_rng(0).integers(0, 256, (4, 5, 4), np.uint8)  # an RGBA photo
+  write_png(str(tmp_path / "photo.png"), photo)
+  with pytest.raises(ValueError, match=r"photo\.png is a 4-channel 8-bit image whose G channel "
+                     r"reaches \d+: a colour image, not depth"):  # fmt: skip
+    images.load_depth(str(tmp_path / "photo.png"))
+
+
+@pytest.mark.parametrize("unit_mm, word", [(10, "nearer"), (0.01, "farther")])
+def test_depth_in_another_unit_stops_the_readers_naming_the_file(broken, unit_mm, word):
+  """A REAL depth PNG in centimetres (objects at 7 cm) or hundredths of a millimetre (70 m):
+  the train and test readers name the file instead of posing nonsense."""
+  for entry, read in (
+    ("train/scene_1/0000", lambda: nocs.NocsTrainSource(broken, "real")[0]),
+    ("test/scene_1/0000", lambda: nocs.NocsTestSource(broken, "REAL275", masks="gt")[0]),
+  ):
+    path = os.path.join(broken, "real", entry + "_depth.png")
+    mm = cv2.imread(path, cv2.IMREAD_UNCHANGED).astype(np.float64)
+    write_png(path, np.clip(mm / unit_mm, 0, 65535).astype(np.uint16))
+    with pytest.raises(
+      ValueError,
+      match=rf"{re.escape(path)}: the masked objects lie .* m away "
+      rf"\(median\), {word} than .*: the readers take uint16 millimetre depth",
+    ):
+      read()
+
+
 @pytest.mark.skipif(bool(GENERATOR_MISSING), reason=GENERATOR_MISSING)
 def test_synthetic_generator_output_reads_back(tmp_path):
   root = str(tmp_path / "synthetic")
@@ -330,3 +358,41 @@ def test_window_items_skip_as_whole_records_do(broken):
   source = nocs.NocsTrainSource(broken, "real", windows=True)
   assert source[0] is None
   assert source.skips.files()["no depth under the mask"] == [prefix + "_mask.png (instance 1)"]
+
+
+def test_every_bad_nocs_label_is_named_at_once(broken):
+  camera = os.path.join(broken, "camera/train/00000")
+  bad = []
+  for name, key, value in (("0000", "scales", np.float32([0.2, -1.0])), ("0001", "class_ids", [9])):
+    path = os.path.join(camera, f"{name}_label.pkl")
+    with open(path, "rb") as f:
+      raw = pickle.load(f)
+    raw[key] = value
+    with open(path, "wb") as f:
+      pickle.dump(raw, f)
+    bad.append(path)
+  with pytest.raises(ValueError) as e:
+    nocs.NocsTrainSource(broken, "camera")
+  lines = str(e.value).splitlines()
+  assert lines[0].startswith("2 label files of ") and "--skip_bad_labels" in lines[0]
+  assert lines[1].startswith(f"  {bad[0]}: scales of instance 1 is -1.0, not positive")
+  assert lines[2].startswith(f"  {bad[1]}: class_ids of instance 0 is 9, outside 1..6")
+  with pytest.raises(ValueError, match="no annotated instances"):  # both images were bad
+    nocs.NocsTrainSource(broken, "camera", skip_bad_labels=True)
+
+
+def test_the_training_loop_lists_skipped_labels_in_the_workdir(tmp_path, capsys):
+  from sphere_jax.train import loop
+
+  loop._report_labels(
+    str(tmp_path), ["a_label.pkl: scales of instance 0 is 0.0"], ["b (instance 1)"]
+  )
+  assert (
+    tmp_path / "skipped_labels.txt"
+  ).read_text() == "a_label.pkl: scales of instance 0 is 0.0\n"
+  assert capsys.readouterr().out == (
+    "labels: 1 rotations within 0.01 of orthonormal re-orthonormalised; 1 bad label files "
+    f"skipped (listed in {tmp_path / 'skipped_labels.txt'})\n"
+  )
+  loop._report_labels(str(tmp_path), [], [])  # a resume with the labels fixed
+  assert not (tmp_path / "skipped_labels.txt").exists() and capsys.readouterr().out == ""

@@ -293,11 +293,10 @@ def test_run_one_trains_resumes_and_skips_by_what_is_on_disk(tmp_path, monkeypat
   assert all(a["rc"] == 0 and a["wall_s"] >= 0 for a in record["attempts"])
   assert run() == ("done", [])  # metrics.json there: nothing runs
   train_call = [a for a in record["attempts"] if a["phase"] == "train"][0]["command"]
-  assert train_call[-4:] == [
+  assert train_call[-3:] == [  # a fresh workdir: no --resume (it needs a config.json)
     "--config.train.num_steps=3",
     "--config.loss.name=l2",
     "--config.seed=3",
-    "--resume",
   ]
   with open(os.path.join(workdir, "eval", "metrics.json"), "w") as f:
     f.write('{"metrics": {')  # cut short by a kill
@@ -310,6 +309,8 @@ def test_run_one_trains_resumes_and_skips_by_what_is_on_disk(tmp_path, monkeypat
   monkeypatch.setenv("FAKE_STEPS", "5")
   json.dump({"train": {"num_steps": 5}}, open(os.path.join(workdir, "config.json"), "w"))
   assert run() == ("ran", ["train.py", "evaluate.py"])  # checkpoint 3 of 5 steps: resume
+  record = json.load(open(os.path.join(workdir, execute.RUN_RECORD)))
+  assert [a for a in record["attempts"] if a["phase"] == "train"][-1]["command"][-1] == "--resume"
   os.remove(os.path.join(workdir, "eval", "metrics.json"))
   monkeypatch.setenv("FAKE_EVAL_RC", "1")
   status, calls = run()
@@ -325,7 +326,7 @@ def test_run_one_trains_resumes_and_skips_by_what_is_on_disk(tmp_path, monkeypat
   assert result.status == "ran"
   calls = [json.loads(line) for line in log.read_text().splitlines()][-2:]
   assert calls[0][:3] == ["evaluate.py", "--workdir", workdir] and "--config" not in calls[0]
-  assert calls[1] == [
+  assert calls[1] == [  # the run's config.json with the split's overrides, no --config file
     "evaluate.py", "--workdir", workdir, "--overlays", "0", "--config.data.root=data/hard",
     "--out", os.path.join(workdir, "eval_hard"),
   ]  # fmt: skip
@@ -368,7 +369,8 @@ def test_cli_config_overrides_become_the_fixed_overrides_of_every_run(tmp_path, 
   assert stored["sets"] == [["train.num_steps", "5"], jitter]
   # Each run's train.py gets them back as --config overrides, which parse to the same values.
   flags = [plan.Override(k, v).flag() for k, v in stored["sets"]]
-  config = plan.apply_overrides(plan.make_plan(base, [], [], [1], False)[1], stored["sets"])
+  sets = [plan.Override(k, v) for k, v in stored["sets"]]
+  config = plan.apply_overrides(plan.make_plan(base, [], [], [1], False)[1], sets)
   assert flags[0] == "--config.train.num_steps=5" and config.train.num_steps == 5
   assert config.augment.color_jitter == (0.1, 0.2, 0.3, 0.0)
   # Other overrides for the same folder: refused, naming what differs.
@@ -442,3 +444,23 @@ def test_killed_study_resumes_without_redoing_finished_runs(tmp_path):
     cmd[:-1] + ["train.keep_checkpoints=2,3,4"], capture_output=True, text=True, **kw
   )
   assert refused.returncode == 2 and "--extend" in refused.stderr
+
+
+def test_an_interrupted_study_lets_its_run_end_cleanly(monkeypatch):
+  """SIGTERM of the study is passed on to its run at once (which then exits 143 after its own
+  clean-up); after a Ctrl-C the run, which got it too, may end by itself, else it is passed on."""
+  from sphere_jax import logs
+
+  child = (
+    "import signal, sys, time\n"
+    "signal.signal(signal.SIGTERM, lambda *a: sys.exit(143))\n"
+    "print('ready', flush=True)\n"
+    "time.sleep(60)\n"
+  )
+  for interrupt, status in ((logs.Terminated(), 143), (KeyboardInterrupt(), -signal.SIGINT)):
+    monkeypatch.setattr(execute, "CTRL_C_GRACE_S", 0.2)
+    proc = subprocess.Popen([sys.executable, "-c", child], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline() == "ready\n"
+    start = time.monotonic()
+    assert execute._stop_child(proc, interrupt) == status
+    assert time.monotonic() - start < 30

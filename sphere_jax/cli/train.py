@@ -17,7 +17,7 @@ import os
 
 from absl import flags
 
-from sphere_jax import command_line
+from sphere_jax import command_line, logs
 
 USAGE = """\
 Trains SpherePose into --workdir: config.json, checkpoints/, metrics.jsonl, TensorBoard events.
@@ -41,6 +41,11 @@ def define_flags(fv: flags.FlagValues, argv: list[str] | None = None) -> None:
     "step", None, "with --resume: continue from this checkpoint (default: newest intact)",
     flag_values=fv,
   )  # fmt: skip
+  flags.DEFINE_bool(
+    "skip_bad_labels", False, "train on the other images when label files cannot train (the "
+    "skipped ones go to <workdir>/skipped_labels.txt); --config.data.skip_bad_labels=True",
+    flag_values=fv,
+  )  # fmt: skip
 
 
 def resolve_config(fv: flags.FlagValues):
@@ -61,8 +66,13 @@ def resolve_config(fv: flags.FlagValues):
       f"{checkpoints} already holds checkpoints: pass --resume to continue that run, "
       "or choose another --workdir (nothing is overwritten)"
     )
-  if fv.resume and os.path.exists(os.path.join(workdir, "config.json")):
-    saved = config_lib.read_config(workdir)  # migrated and validated
+  if fv.resume and not os.path.exists(os.path.join(workdir, "config.json")):
+    raise command_line.UsageError(
+      f"--resume: {os.path.join(workdir, 'config.json')} not found, so {workdir} holds no run "
+      "to continue (is --workdir right?); leave --resume out to start a new run there"
+    )
+  if fv.resume:
+    saved = config_lib.read_config(workdir, unknown="refuse")  # migrated and validated
     file_config = config if fv["config"].present else None
     overrides = config_flags.get_override_values(fv["config"])
     changes = resume_lib.requested_changes(saved, file_config, overrides)
@@ -74,8 +84,41 @@ def resolve_config(fv: flags.FlagValues):
     config_lib.import_extensions(config, where=f"--config {fv['config'].config_filename}")
     config_lib.extensions.record(config)  # config.json names the modules the run needs
     config_lib.validate(config)
+  if fv.skip_bad_labels:
+    config.data.skip_bad_labels = True
   config_lib.check_registered(config)  # the loss, the grid and the image backbone
   return config, workdir
+
+
+LOCK_FILE = "train.lock"
+
+
+def lock_workdir(workdir: str):
+  """The workdir's lock for this run (process 0 of a multi-host run takes it; the others get
+  None): a second run into it stops naming this one's pid. Taken before anything is written."""
+  from sphere_jax.io import workdir_lock
+  from sphere_jax.train import parallel
+
+  if not parallel.is_lead_by_environment():
+    return None
+  lock = workdir_lock.acquire(workdir, LOCK_FILE, what="training run", remove=True)
+  if lock.previous:
+    print(
+      f"note: took over the lock of {workdir_lock.describe(lock.previous)}, which ended "
+      "without releasing it (killed?)"
+    )
+  return lock
+
+
+def resume_note(workdir: str) -> str:
+  """What an interrupted run says to continue it (`logs.interrupt_note`)."""
+  import shlex
+
+  from sphere_jax.config import files
+
+  if not os.path.isfile(os.path.join(workdir, files.CONFIG_JSON)):
+    return f"nothing was saved in {workdir}: run the same command again"
+  return f"resume with: {command_line.program_name()} --workdir {shlex.quote(workdir)} --resume"
 
 
 def train_from_flags(fv: flags.FlagValues) -> int:
@@ -87,9 +130,15 @@ def train_from_flags(fv: flags.FlagValues) -> int:
   compile_cache.enable()  # $SPHERE_JAX_CACHE=off disables it
   config, workdir = resolve_config(fv)
   image_features.require_pretrained(config)  # before data preparation (minutes on real data)
-  datasets.prepare(config)
-  print(f"training {config.data.name} in {workdir}")
-  loop.train(config, workdir, resume=fv.resume, step=fv.step)
+  lock = lock_workdir(workdir)
+  try:
+    with logs.interrupt_note(lambda: resume_note(workdir)):
+      datasets.prepare(config)
+      print(f"training {config.data.name} in {workdir}")
+      loop.train(config, workdir, resume=fv.resume, step=fv.step)
+  finally:
+    if lock is not None:
+      lock.release()
   print(f"trained; checkpoints in {os.path.join(workdir, 'checkpoints')}")
   return 0
 

@@ -44,7 +44,8 @@ from sphere_jax import progress as progress_lib
 from sphere_jax.data import label_fit
 from sphere_jax.data.formats import images, nocs
 from sphere_jax.data.skips import SkipLog
-from sphere_jax.io import safe_pickle
+from sphere_jax.geometry import camera
+from sphere_jax.io import atomic_write, safe_pickle
 
 SPLITS = {
   "camera_train": ("camera", "train"),
@@ -90,11 +91,22 @@ class ModelSizes:
         dims = _read_numbers(path, 3)
         scale = float(np.linalg.norm(dims))
         return (dims / scale).astype(np.float32), scale
-    pickle_path = os.path.join(models, f"{self.source}_{self.split}.pkl")
-    points = _load_model_points(pickle_path).get(line.model_id)
+    points = _load_model_points(self.points_file()).get(line.model_id)
     if points is None:
       return None
     return (2.0 * np.abs(np.asarray(points)).max(0)).astype(np.float32), None
+
+  def points_file(self) -> str:
+    return os.path.join(self.root, "obj_models", f"{self.source}_{self.split}.pkl")
+
+  def looked_for(self, line: images.MetaLine) -> str:
+    """Where `lookup` looked for a meta line's model, for the message when it found nothing."""
+    models = os.path.join(self.root, "obj_models")
+    if self.source == "camera":
+      first = os.path.join(models, self.split, line.synset, line.model_id, "bbox.txt")
+    else:
+      first = os.path.join(models, f"real_{self.split}", line.model_id + ".txt")
+    return f"{first}, and model {line.model_id!r} in {self.points_file()}"
 
 
 def _read_numbers(path: str, count: int) -> np.ndarray:
@@ -119,15 +131,8 @@ def image_list(root: str, source: str, split: str) -> list[str]:
   for scene in sorted(os.listdir(split_dir)):
     for color in sorted(glob.glob(os.path.join(split_dir, scene, "*_color.png"))):
       entries.append(f"{split}/{scene}/{os.path.basename(color).split('_')[0]}")
-  with open(path, "w") as f:
-    f.writelines(entry + "\n" for entry in entries)
+  atomic_write.write_text(path, "".join(entry + "\n" for entry in entries))
   return entries
-
-
-def _backproject(pixels: np.ndarray, z: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
-  """(N, 3) camera-frame points of (N, 2) (row, col) pixels at depths (N,)."""
-  fx, fy, cx, cy = intrinsics
-  return np.stack([(pixels[:, 1] - cx) * z / fx, (pixels[:, 0] - cy) * z / fy, z], -1)
 
 
 class _Task(NamedTuple):
@@ -178,7 +183,7 @@ def annotate_image(task: _Task) -> tuple[nocs.NocsLabel | None, list[tuple[str, 
       skips.append((f"unreadable object model file ({e})", where))
       continue
     if size is None:
-      skips.append(("no object model size", where))
+      skips.append(("no object model size", f"{where}: looked for {task.models.looked_for(line)}"))
       continue
     sizes, metric_scale = size
     try:
@@ -189,7 +194,8 @@ def annotate_image(task: _Task) -> tuple[nocs.NocsLabel | None, list[tuple[str, 
         scale = metric_scale
       else:
         pixels = np.argwhere(valid)
-        points = _backproject(pixels, depth[valid].astype(np.float64), intrinsics)
+        z = depth[valid].astype(np.float64)
+        points = camera.backproject(pixels[:, 0], pixels[:, 1], z, intrinsics)
         nocs_points = np.clip(coord[valid], 0.0, 1.0) - 0.5
         scale, rotation, translation, _ = label_fit.ransac_umeyama(nocs_points, points, rng)
     except (ValueError, cv2.error) as e:
@@ -249,8 +255,8 @@ def prepare_split(
         nocs.write_label(os.path.join(root, source, task.entry + "_label.pkl"), label)
         labelled.append(task.entry)
         instances += len(label.instance_ids)
-  with open(os.path.join(root, source, f"{split}_list.txt"), "w") as f:
-    f.writelines(entry + "\n" for entry in labelled)
+  list_path = os.path.join(root, source, f"{split}_list.txt")
+  atomic_write.write_text(list_path, "".join(entry + "\n" for entry in labelled))
   return SplitSummary(name, len(entries), len(labelled), instances, skips)
 
 

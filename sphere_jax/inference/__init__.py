@@ -12,12 +12,14 @@ weights alone, no optimizer), which training's rotation-only mode shares.
 
 from sphere_jax.inference.predictor import (
   INPUT_NAMES,
-  MAX_MEDIAN_DEPTH,
+  MAX_OBJECT_DEPTH,
+  MIN_OBJECT_DEPTH,
   ExportedPredictor,
   ImagePoser,
   PosePrediction,
   Predictor,
   bucket_sizes,
+  check_finite_weights,
   check_image_inputs,
   class_names_of_config,
   load_exported,
@@ -27,12 +29,14 @@ from sphere_jax.inference.predictor import (
 
 __all__ = [
   "INPUT_NAMES",
-  "MAX_MEDIAN_DEPTH",
+  "MAX_OBJECT_DEPTH",
+  "MIN_OBJECT_DEPTH",
   "ExportedPredictor",
   "ImagePoser",
   "PosePrediction",
   "Predictor",
   "bucket_sizes",
+  "check_finite_weights",
   "check_image_inputs",
   "class_names_of_config",
   "load_exported",

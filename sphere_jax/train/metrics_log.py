@@ -17,7 +17,7 @@ from matplotlib import ticker
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from sphere_jax.io import tensorboard_events
+from sphere_jax.io import atomic_write, tensorboard_events
 
 # What each logged scalar is, for the plot: (panel title, y-axis label with its unit).
 # The loss terms are those of train/step.py `compute_losses`.
@@ -81,8 +81,11 @@ class MetricsLog:
     if not self.enabled:
       return
     record = {"step": int(step), **{k: float(v) for k, v in metrics.items()}}
-    with open(self.path, "a") as f:
-      f.write(json.dumps(record) + "\n")
+    try:
+      with open(self.path, "a") as f:
+        f.write(json.dumps(record) + "\n")
+    except OSError as e:  # a full disk's ENOSPC names no file by itself
+      raise atomic_write.named(e, self.path) from e
     if self.events is not None:
       values = {k: v for k, v in record.items() if k != "step"}
       self.events.scalars(record["step"], values, prefix=tensorboard_events.TRAIN)

@@ -81,6 +81,8 @@ class NocsTrainSource(TableSource):
     windows: items are `WindowInstance`s (the training pipeline's, and the record writer's,
       fast path: only the crop window is converted, the same samples bit for bit), not
       whole-image `InstanceRecord`s. Consecutive instances of one image decode it once.
+    skip_bad_labels: train on the other images when label files cannot train (`bad_labels`
+      lists them); default: labels.BadLabels naming every one of them.
   """
 
   def __init__(
@@ -92,6 +94,7 @@ class NocsTrainSource(TableSource):
     fill_holes: bool = False,
     min_valid_pixels: int = 1,
     windows: bool = False,
+    skip_bad_labels: bool = False,
   ):
     self.windows = windows
     self._last = None  # (image position, RawFrame, filled depth or None, index): last decoded
@@ -111,6 +114,8 @@ class NocsTrainSource(TableSource):
       else "raw"
     )
     self.entries: list[str] = []
+    self.bad_labels: list[str] = []  # every label file that cannot train, with the reason
+    self.repaired: list[str] = []  # rotations re-orthonormalised ('path (instance i)')
     rows = []
     for entry in entries:
       prefix = os.path.join(self.root, source, entry)
@@ -120,12 +125,18 @@ class NocsTrainSource(TableSource):
         continue
       if not os.path.isfile(prefix + "_color.png"):
         raise FileNotFoundError(f"label {label_path} has no image {prefix}_color.png")
-      label = read_label(label_path)
+      try:  # every label is checked before training: all bad files reported at once
+        label = labels.read_label(label_path, len(CATEGORIES), self.repaired)
+      except ValueError as e:
+        self.bad_labels.append(str(e))
+        self.skips.add("bad label file (--skip_bad_labels)", label_path)
+        continue
       if len(label.instance_ids) == 0:
         self.skips.add("label without instances", label_path)
         continue
       rows.append(label)
       self.entries.append(entry)
+    labels.check_all(self.bad_labels, list_path, skip=skip_bad_labels)
     if self.skips:
       logging.warning("NocsTrainSource(%s): skipped\n%s", list_path, self.skips.summary())
     if not rows:
@@ -184,6 +195,7 @@ class NocsTrainSource(TableSource):
     )
     if mask is None:
       return None
+    images.check_object_depth(frame.depth, mask, self.depth_path(index))
     return self._table.record(
       index,
       source=prefix,
@@ -333,7 +345,7 @@ class NocsTestSource:
   def __getitem__(self, index: int) -> TestImage:
     path = self.files[int(index)]
     data = self._read_results(path)
-    image_path = data["image_path"]
+    image_path = labels.text(data, "image_path", path)
     image_path = image_path[5:] if image_path.startswith("data/") else image_path
     prefix = os.path.join(self.root, image_path)
     mask_path = prefix + "_mask.png" if self.masks == "gt" else None  # mrcnn: not needed
@@ -389,6 +401,7 @@ class NocsTestSource:
       scores = labels.field(data, "pred_scores", path, np.float32, (k,))
       labels.check_finite(path, pred_scores=scores)
     valid = valid_detections(det_masks, class_ids, frame.depth, len(CATEGORIES))
+    images.check_object_depth(frame.depth, det_masks[valid].any(0), self.depth_path(image_path))
     for j in np.flatnonzero(~valid & ~unmatched):
       self.skips.add("detection without enough depth pixels", f"{path} (detection {j})")
     return TestImage(
