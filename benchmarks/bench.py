@@ -14,8 +14,9 @@ encoder's compiled temp memory per attention kind over nside), pipeline (trainin
 one core, PNG reader vs record shards; needs --data or generates a small synthetic set).
 
 train and infer run once per variant (--variants, `old_new.VARIANTS`): 'old' is this code with
-the speed switches off (encoder and DINOv2 unrolled, dense grouping: today's default), 'scan'
-the encoder and DINOv2 scanned, 'segment' segment-op grouping. The variants are compiled in
+the speed switches off (encoder and DINOv2 unrolled, dense ball-query grouping), 'scan' the
+encoder and DINOv2 scanned, 'segment' segment-op ball query, 'knn' / 'knn_dense' kNN grouping
+as segment-op pairs / a top-k table (in both PointNet++). The variants are compiled in
 turn and timed in interleaved rounds in one process; the tables give each figure's ratio to
 'old'.
 

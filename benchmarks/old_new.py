@@ -4,11 +4,15 @@ The benchmark reports every speed change as a ratio measured in the same process
 same minutes, so a loaded or throttled machine moves both sides alike. The old code is not a
 checkout: it is this code with the speed switches off.
 
-* 'old': the code before the speed switches existed, which is also today's default: the
-  encoder unrolled (`model.scan_layers=False`), DINOv2's blocks as a Python loop, dense
-  ball-query grouping in both PointNet++;
+* 'old': the code before the speed switches existed: the encoder unrolled
+  (`model.scan_layers=False`), DINOv2's blocks as a Python loop, dense ball-query grouping in
+  both PointNet++ (the CPU default's grouping, and the paper configs' t/s net's);
 * 'scan': 'old' with the encoder and DINOv2's blocks each one `scan` over stacked weights;
-* 'segment': 'old' with `grouping='segment'` in both PointNet++ (exact pairs, segment_max).
+* 'segment': 'old' with `grouping='segment'` in both PointNet++ (exact pairs, segment_max);
+* 'knn': 'old' with `grouping='knn'` in both PointNet++ (k nearest neighbours as packed pairs,
+  segment_max: the paper configs' ColorPointNet++ grouping);
+* 'knn_dense': 'old' with `grouping='knn_dense'` in both (the same neighbours as a top-k table,
+  max over k).
 """
 
 import time
@@ -19,7 +23,8 @@ from flax import nnx
 
 from sphere_jax.models import dinov2
 
-VARIANTS = ("old", "scan", "segment")
+VARIANTS = ("old", "scan", "segment", "knn", "knn_dense")
+_GROUPING = {"segment": "segment", "knn": "knn", "knn_dense": "knn_dense"}  # else dense
 
 
 def variant_config(config, name: str):
@@ -29,7 +34,7 @@ def variant_config(config, name: str):
   c = config.copy_and_resolve_references()
   m = c.model
   m.scan_layers = name == "scan"
-  m.pointnet2.grouping = m.tsnet.grouping = "segment" if name == "segment" else "dense"
+  m.pointnet2.grouping = m.tsnet.grouping = _GROUPING.get(name, "dense")
   return c
 
 

@@ -1,5 +1,7 @@
 """PointNet2MSG: the paper's parameter counts, a NumPy float64 forward oracle, SO(3) invariance
-of ColorPointNet++ (and its absence with use_xyz=True), BatchNorm statistics and sharding."""
+of ColorPointNet++ (and its absence with use_xyz=True), BatchNorm statistics and sharding; the
+four groupings (ball query dense / segment, kNN knn / knn_dense) against the oracle, their
+layouts' gradients against each other."""
 
 import functools
 
@@ -108,9 +110,9 @@ def test_parameter_counts_match_paper():
 # -- NumPy float64 oracle of the whole forward pass -------------------------------------------
 
 
-def np_fps(p, n):
+def np_fps(p, n, skip=True):
   min_d2, idx = np.full(len(p), np.inf), [0]
-  eligible = (p**2).sum(-1) > 1e-3
+  eligible = (p**2).sum(-1) > 1e-3 if skip else np.ones(len(p), bool)
   for _ in range(1, n):
     min_d2 = np.minimum(min_d2, ((p - p[idx[-1]]) ** 2).sum(-1))
     idx.append(int(np.argmax(np.where(eligible, min_d2, -1.0))))
@@ -125,6 +127,12 @@ def np_ball_query(p, c, r, k):
       out[j] = hits[0]
       out[j, : len(hits)] = hits
   return out
+
+
+def np_knn(p, c, k):
+  """The k nearest of p to each centre, in float64; equal distances keep index order."""
+  d2 = ((c[:, None] - p[None]) ** 2).sum(-1)
+  return np.argsort(d2, axis=1, kind="stable")[:, :k]
 
 
 def np_interpolate(known, feats, unknown):
@@ -150,14 +158,15 @@ def np_mlp(mlp, x, train):
   return x
 
 
-def np_pointnet2(model, xyz, feats, use_xyz, train):
+def np_pointnet2(model, xyz, feats, use_xyz, train, knn=False, skip=True):
   lx, lf = [xyz], [feats]
   for sa in model.sa:
     px, pf = lx[-1], lf[-1]
-    centres = np.stack([px[b, np_fps(px[b], sa.npoint)] for b in range(len(px))])
+    centres = np.stack([px[b, np_fps(px[b], sa.npoint, skip)] for b in range(len(px))])
     pooled = []
     for r, k, mlp in zip(sa.radii, sa.nsamples, sa.scales):
-      idx = [np_ball_query(px[b], centres[b], r, k) for b in range(len(px))]
+      group = (lambda p, c, r, k: np_knn(p, c, k)) if knn else np_ball_query
+      idx = [group(px[b], centres[b], r, k) for b in range(len(px))]
       g = np.stack([pf[b][idx[b]] for b in range(len(px))])
       if use_xyz:
         rel = np.stack([px[b][idx[b]] - centres[b][:, None] for b in range(len(px))])
@@ -357,3 +366,82 @@ def test_segment_and_dense_grouping_give_equal_gradients_float64():
 def test_unknown_grouping_raises():
   with pytest.raises(ValueError, match="grouping='sparse'"):
     PointNet2MSG(3, use_xyz=False, grouping="sparse", rngs=nnx.Rngs(0))
+
+
+# -- kNN grouping (the paper's): knn (pairs + segment_max) and knn_dense (top-k table) ---------
+
+
+def make_knn(use_xyz, grouping, seed=7):
+  """The paper configs' ColorPointNet++ rules: kNN grouping, VI-Net's FPS (no origin skip)."""
+  model = PointNet2MSG(
+    3, use_xyz=use_xyz, grouping=grouping, fps_skip_sq_norm=None, **SMALL, rngs=nnx.Rngs(seed)
+  )
+  return random_batch_norms(model, seed)
+
+
+KNN_COLOR = make_knn(False, "knn")
+
+
+@pytest.mark.parametrize(
+  "model, use_xyz, train",
+  [(KNN_COLOR, False, True), (make_knn(True, "knn"), True, False)],
+)
+def test_knn_grouping_matches_numpy_oracle(model, use_xyz, train):
+  """Each scale's k = nsamples nearest (ties by index), every level; BatchNorm in train mode
+  over the (B, S, k) table, which kNN fills without padding. (knn_dense: equal to knn in
+  `test_knn_layouts_give_equal_gradients_float64`.)"""
+  want = np_pointnet2(model, XYZ, RGB, use_xyz, train, knn=True, skip=False)
+  with jax.enable_x64(True):
+    got, _ = forward(
+      clone(model, train=train, dtype=jnp.float64), jnp.asarray(XYZ), jnp.asarray(RGB)
+    )
+  np.testing.assert_allclose(np.asarray(got), want, rtol=1e-9, atol=1e-9)
+  # Not the ball query's answer: the oracle tells the two neighbourhoods apart here.
+  ball = np_pointnet2(model, XYZ, RGB, use_xyz, train, knn=False, skip=False)
+  assert np.abs(ball - want).max() > 1e-3
+
+
+@settings(max_examples=3, deadline=None)
+@given(q=quaternions)
+def test_knn_colorpointnet2_is_rotation_invariant_float64(q):
+  """kNN, FPS and 3-NN see only distances: the features of the rotated normalised cloud are the
+  features of the cloud (no radius, no origin rule involved). Train mode: the batch statistics
+  too are those of the unrotated batch."""
+  assume(np.linalg.norm(q) > 0.1)
+  g = rotation(q)
+  with jax.enable_x64(True):
+    m = clone(KNN_COLOR, train=True, dtype=jnp.float64)
+    base, stats = forward(m, jnp.asarray(XYZ), jnp.asarray(RGB))
+    turned, turned_stats = forward(m, jnp.asarray(XYZ @ g.T), jnp.asarray(RGB))
+  np.testing.assert_allclose(np.asarray(turned), np.asarray(base), atol=1e-9, rtol=0)
+  assert np.abs(np.asarray(base)).max() > 1e-2
+  for a, b in zip(jax.tree.leaves(turned_stats), jax.tree.leaves(stats), strict=True):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-9, rtol=0)
+
+
+def test_knn_layouts_give_equal_gradients_float64():
+  """knn (pairs, segment_max) and knn_dense (top-k table, max over k): the same loss and
+  parameter gradients in train mode, relative xyz included (the t/s net's features)."""
+  with jax.enable_x64(True):
+    xyz, rgb = jnp.asarray(XYZ[:2]), jnp.asarray(RGB[:2])
+    two = {k: v[:2] for k, v in SMALL.items() if k != "nsamples"} | {"nsamples": (8, 16)}
+    models = [
+      random_batch_norms(PointNet2MSG(3, use_xyz=True, grouping=g, **two, rngs=nnx.Rngs(5)), 5)
+      for g in ("knn", "knn_dense")
+    ]
+    pairs, table = (clone(m, train=True, dtype=jnp.float64) for m in models)
+    v_p, g_p = loss_and_grads(pairs, xyz, rgb)
+    v_t, g_t = loss_and_grads(table, xyz, rgb)
+  np.testing.assert_allclose(float(v_p), float(v_t), rtol=1e-12)
+  leaves_p, leaves_t = jax.tree.leaves(g_p), jax.tree.leaves(g_t)
+  assert len(leaves_p) == len(leaves_t) and max(np.abs(g).max() for g in leaves_t) > 1e-2
+  for a, b in zip(leaves_p, leaves_t):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-8, atol=1e-10)
+
+
+def test_knn_needs_k_points_at_every_level():
+  table = dict(npoints=(8,), radii=((0.1, 0.2),), nsamples=(4, 12), sa_mlps=((4,),))
+  model = PointNet2MSG(3, use_xyz=False, grouping="knn", fp_mlps=((4,),), **table, rngs=nnx.Rngs(0))
+  model.eval()
+  with pytest.raises(ValueError, match="kNN grouping of 12 neighbours needs at least 12 points"):
+    model(jnp.zeros((1, 10, 3)), jnp.zeros((1, 10, 3)))

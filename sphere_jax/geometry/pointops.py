@@ -11,6 +11,9 @@ behaviour carry over:
   `model.pointnet2.fps_skip_origin`, `model.tsnet.fps_skip_origin`);
 * ball query takes the first k points in index order with d^2 < r^2 (strict), pads with the
   first hit, and returns index 0 everywhere when there is no hit;
+* k nearest neighbours (the grouping of the paper's text: "the kNN operation employed in the
+  grouping and interpolation processes") take the k smallest distances, equal distances in
+  index order; no radius, no padding;
 * 3-NN interpolation weights by 1 / (d + 1e-8) with Euclidean d, normalised to sum 1.
 
 Everything is brute force over dense distance matrices (about 2k points per object: brute force
@@ -172,6 +175,29 @@ def ball_query(points: jax.Array, centers: jax.Array, radius: float, k: int) -> 
   return ball_query_from_sq_dists(pairwise_sq_dists(centers, points), radius, k)
 
 
+def knn_from_sq_dists(sq_dists: jax.Array, k: int) -> jax.Array:
+  """k nearest neighbours on precomputed squared distances (lets several k share one matrix).
+
+  Ties: equal distances keep index order (`lax.top_k` is stable), so the k nearest of a row
+  are its first k in the order (distance, index), and the k1 nearest are a prefix of the k2
+  nearest for k1 < k2: one call with the largest k serves every scale of a level.
+
+  Args:
+    sq_dists: (S, N) squared distances from S centres to N points.
+    k: neighbours per centre, a static int in [1, N] (unlike a ball, no padding exists).
+
+  Returns:
+    (S, k) int32 indices into the N points, nearest first.
+  """
+  if sq_dists.ndim != 2:
+    raise ValueError(f"pointops.knn: `sq_dists` must be (S, N), got {sq_dists.shape}")
+  num = sq_dists.shape[1]
+  if not 1 <= k <= num:
+    raise ValueError(f"pointops.knn: k={k} must be in [1, N={num}]")
+  _, idx = lax.top_k(-sq_dists, k)
+  return idx.astype(jnp.int32)
+
+
 def knn(points: jax.Array, queries: jax.Array, k: int) -> tuple[jax.Array, jax.Array]:
   """k nearest neighbours by brute force.
 
@@ -187,11 +213,9 @@ def knn(points: jax.Array, queries: jax.Array, k: int) -> tuple[jax.Array, jax.A
   """
   _check_points("knn", "points", points)
   _check_points("knn", "queries", queries)
-  num = points.shape[0]
-  if not 1 <= k <= num:
-    raise ValueError(f"pointops.knn: k={k} must be in [1, N={num}]")
-  neg_d2, idx = lax.top_k(-pairwise_sq_dists(queries, points), k)
-  return idx.astype(jnp.int32), -neg_d2
+  sq_dists = pairwise_sq_dists(queries, points)
+  idx = knn_from_sq_dists(sq_dists, k)
+  return idx, jnp.take_along_axis(sq_dists, idx, axis=1)
 
 
 def group(values: jax.Array, idx: jax.Array) -> jax.Array:

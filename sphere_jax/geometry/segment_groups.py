@@ -1,4 +1,7 @@
-"""Ball-query neighbourhoods as packed (centre, neighbour) pairs, pooled with segment ops.
+"""Neighbourhoods as packed (centre, neighbour) pairs, pooled with segment ops.
+
+Two neighbourhoods: ball query (`ball_query_pairs`, the predecessors' CUDA kernel) and k
+nearest neighbours (`knn_pairs`, the grouping of the paper's text). Ball query first:
 
 The dense PointNet++ path (`pointops.ball_query` + `pointops.group` + max over the k axis) keeps
 a padded (S, k) table: a centre with c < k hits repeats its first hit k - c + 1 times, and a
@@ -68,19 +71,43 @@ def ball_query_pairs(sq_dists: jax.Array, radius: float, k: int) -> PointPairs:
   )
 
 
+def knn_pairs(idx: jax.Array) -> PointPairs:
+  """k-nearest-neighbour neighbourhoods as packed pairs.
+
+  A kNN neighbourhood always holds exactly k distinct points (k <= N), so no slot is unused,
+  no pair is repeated and every weight is 1: the pairs are the dense (S, k) table's rows in
+  order (slot s * k + j is centre s's j-th nearest), centre ids sorted.
+
+  Args:
+    idx: (S, k) int indices of each centre's k nearest points (`pointops.knn_from_sq_dists`).
+
+  Returns:
+    PointPairs with P = S * k.
+  """
+  if idx.ndim != 2:
+    raise ValueError(f"segment_groups.knn_pairs: `idx` must be (S, k), got {idx.shape}")
+  s, k = idx.shape
+  centre = jnp.repeat(jnp.arange(s, dtype=jnp.int32), k)
+  return PointPairs(centre, idx.reshape(-1).astype(jnp.int32), jnp.ones((s * k,), jnp.float32))
+
+
 def neighbourhood_sizes(pairs: PointPairs, num_centres: int) -> jax.Array:
   """(S,) int32 number of distinct pairs per centre (segment_sum of the used slots)."""
   used = (pairs.centre < num_centres).astype(jnp.int32)
   return jax.ops.segment_sum(used, pairs.centre, num_segments=num_centres)
 
 
-def segment_max_pool(values: jax.Array, pairs: PointPairs, num_centres: int) -> jax.Array:
+def segment_max_pool(
+  values: jax.Array, pairs: PointPairs, num_centres: int, *, sorted_centres: bool = False
+) -> jax.Array:
   """Max over each centre's pairs.
 
   Args:
     values: (P, C) per-pair values (unused slots are dropped whatever they hold).
-    pairs: from `ball_query_pairs`, P = num_centres * k.
+    pairs: from `ball_query_pairs` or `knn_pairs`, P = num_centres * k.
     num_centres: S, static.
+    sorted_centres: the centre ids do not decrease (`knn_pairs`; not `ball_query_pairs`, whose
+      unused slots carry id S between the centres): passed to XLA as `indices_are_sorted`.
 
   Returns:
     (S, C). Every centre has at least one pair, so no -inf. Gradient: to the maximal pair;
@@ -93,5 +120,5 @@ def segment_max_pool(values: jax.Array, pairs: PointPairs, num_centres: int) -> 
       f"{values.shape}"
     )
   return jax.ops.segment_max(
-    values, pairs.centre, num_segments=num_centres, indices_are_sorted=False
+    values, pairs.centre, num_segments=num_centres, indices_are_sorted=sorted_centres
   )

@@ -6,9 +6,9 @@ and four feature-propagation (FP) levels, every layer a 1x1 convolution without 
 bias-free Dense on the channel axis) + BatchNorm + ReLU, max-pooled over each neighbourhood.
 
 ColorPointNet++ (the paper's SO(3)-invariant backbone) is `PointNet2MSG(3, use_xyz=False)` on
-RGB: xyz then only drives sampling (FPS), grouping (ball query) and interpolation (3-NN), all
-functions of distances, so for a rotation about the origin the features do not change (up to
-floating-point ties). With `use_xyz=True` the neighbour-minus-centre offsets are features too
+RGB: xyz then only drives sampling (FPS), grouping (kNN or ball query) and interpolation (3-NN),
+all functions of distances, so for a rotation about the origin the features do not change (up
+to floating-point ties). With `use_xyz=True` the neighbour-minus-centre offsets are features too
 (VI-Net's t/s net, the paper's PointNet++ ablation) and the output is not invariant.
 
 Parameter counts with the default table: in_features=3, use_xyz=False: 1,389,664;
@@ -21,14 +21,26 @@ statistics are those of the global batch. One difference remains: PyTorch update
 variance with the unbiased batch variance, flax with the biased one (a factor n / (n - 1) with
 n = B * S * k, i.e. below 1e-4 here). Train/eval mode: `model.train()` / `model.eval()`.
 
-Grouping (`grouping`, config `model.pointnet2.grouping` / `model.tsnet.grouping`): 'dense' runs
-the MLP on the padded (B, S, k, C) ball-query table and max-pools over k; 'segment' runs it on
-exact (centre, neighbour) pairs (`geometry.segment_groups`) and pools with `segment_max`, its
-BatchNorm weighting each pair by its multiplicity in the padded table. Both give the same
-outputs, batch statistics and gradients. 'dense' is the default: the pairs fill the same S * k
-slots (the capacity must be static), so 'segment' does the same MLP work plus a scatter; in the
-CPU default train step (configs/synthetic.py, batch 16) it ran at 0.94x the steps/s with 1.10x
-the XLA bytes accessed and 1.13x the temp memory (benchmarks/bench.py, one process).
+Grouping (`grouping`, config `model.pointnet2.grouping` / `model.tsnet.grouping`), the
+neighbourhood and its layout:
+
+* 'dense' and 'segment': ball query (the predecessors' CUDA kernel, `radii` per scale).
+  'dense' runs the MLP on the padded (B, S, k) table and max-pools over k; 'segment' runs it on
+  exact (centre, neighbour) pairs (`geometry.segment_groups`) and pools with `segment_max`, its
+  BatchNorm weighting each pair by its multiplicity in the padded table. Both give the same
+  outputs, batch statistics and gradients; the pairs fill the same S * k slots (the capacity
+  must be static), so 'segment' does the same MLP work plus a scatter (in the CPU default train
+  step, configs/synthetic.py at batch 16, it ran at 0.94x the steps/s with 1.10x the XLA bytes
+  accessed and 1.13x the temp memory; benchmarks/bench.py, one process).
+* 'knn' and 'knn_dense': the k nearest points of each centre, k = `nsamples` per scale (one
+  `top_k` per level serves both scales: the 16 nearest are the first 16 of the 32 nearest);
+  `radii` are not read. The paper's grouping ("given the kNN operation employed in the grouping
+  and interpolation processes", its method section and its appendix on invariance), which
+  needs no radius in the normalised frame. 'knn' packs the (centre, neighbour) pairs and pools
+  them with `segment_max` (the design's segment-op grouping); 'knn_dense' gathers the (S, k)
+  top-k table and takes a max over k. A kNN neighbourhood has exactly k distinct members, so
+  the two layouts hold the same rows and give the same outputs, batch statistics and gradients
+  (tests/test_pointnet2.py); which one is faster is measured in docs/performance_knn.md.
 """
 
 import functools
@@ -40,7 +52,8 @@ from flax import nnx
 
 from sphere_jax.geometry import pointops, segment_groups
 
-GROUPINGS = ("dense", "segment")
+GROUPINGS = ("dense", "segment", "knn", "knn_dense")
+KNN_GROUPINGS = ("knn", "knn_dense")  # k nearest neighbours; the others are ball queries
 
 # PyTorch's `kaiming_normal_` (fan_in, gain sqrt(2), untruncated), which the reference's
 # SharedMLP applies to every convolution; flax's `kaiming_normal` would truncate.
@@ -103,7 +116,7 @@ def _weighted_batch_norm(norm: nnx.BatchNorm, x: jax.Array, weight: jax.Array) -
 
 
 class SetAbstractionMSG(nnx.Module):
-  """Multi-scale set abstraction: FPS centres, ball-query groups per radius, MLP, max-pool."""
+  """Multi-scale set abstraction: FPS centres, groups per scale (ball or kNN), MLP, max-pool."""
 
   def __init__(
     self,
@@ -134,30 +147,46 @@ class SetAbstractionMSG(nnx.Module):
 
   def __call__(self, xyz: jax.Array, features: jax.Array) -> tuple[jax.Array, jax.Array]:
     """xyz: (B, N, 3), features: (B, N, C) -> centres (B, npoint, 3), (B, npoint, out)."""
+    k_max = max(self.nsamples)
+    if self.grouping in KNN_GROUPINGS and k_max > xyz.shape[1]:
+      raise ValueError(
+        f"pointnet2: kNN grouping of {k_max} neighbours needs at least {k_max} points at this "
+        f"level, got {xyz.shape[1]} (nsamples={self.nsamples})"
+      )
     sample = functools.partial(
       pointops.farthest_point_sample, n=self.npoint, skip_sq_norm=self.fps_skip_sq_norm
     )
     centres = jnp.take_along_axis(xyz, jax.vmap(sample)(xyz)[..., None], axis=1)  # (B, S, 3)
-    # One distance matrix per level, shared by both radii (the centres are the same).
+    # One distance matrix per level, shared by both scales (the centres are the same).
     sq_dists = jax.vmap(pointops.pairwise_sq_dists)(centres, xyz)  # (B, S, N)
+    if self.grouping in KNN_GROUPINGS:
+      # Nearest first, ties in index order: each scale's k nearest are a prefix of these.
+      nearest = jax.vmap(lambda d: pointops.knn_from_sq_dists(d, k_max))(sq_dists)
     pooled = []
     for radius, k, mlp in zip(self.radii, self.nsamples, self.scales):
       if self.grouping == "segment":
         pooled.append(self._segment_scale(xyz, features, centres, sq_dists, radius, k, mlp))
         continue
-      query = functools.partial(pointops.ball_query_from_sq_dists, radius=radius, k=k)
-      idx = jax.vmap(query)(sq_dists)  # (B, S, k)
+      if self.grouping == "knn":
+        pooled.append(self._knn_segment_scale(xyz, features, centres, nearest[..., :k], mlp))
+        continue
+      if self.grouping == "knn_dense":
+        idx = nearest[..., :k]  # (B, S, k)
+      else:
+        query = functools.partial(pointops.ball_query_from_sq_dists, radius=radius, k=k)
+        idx = jax.vmap(query)(sq_dists)  # (B, S, k)
       grouped = jax.vmap(pointops.group)(features, idx)  # (B, S, k, C)
       if self.use_xyz:
         # Reference QueryAndGroup order: [relative xyz, features]; offsets not divided by r.
         offsets = jax.vmap(pointops.group)(xyz, idx) - centres[:, :, None, :]
         grouped = jnp.concatenate([offsets, grouped], axis=-1)
-      # Ball-query padding repeats the first hit, so a plain max is the neighbourhood max.
+      # Ball-query padding repeats the first hit, so a plain max is the neighbourhood max
+      # (a kNN table has no padding).
       pooled.append(jnp.max(mlp(grouped), axis=2))
     return centres, jnp.concatenate(pooled, axis=-1)
 
   def _segment_scale(self, xyz, features, centres, sq_dists, radius, k, mlp) -> jax.Array:
-    """One scale on exact (centre, neighbour) pairs: (B, S, out) as the dense path gives."""
+    """One ball-query scale on exact (centre, neighbour) pairs: (B, S, out) as 'dense' gives."""
     s = centres.shape[1]
     pairs = jax.vmap(lambda d: segment_groups.ball_query_pairs(d, radius, k))(sq_dists)
     grouped = jnp.take_along_axis(features, pairs.neighbour[..., None], axis=1)  # (B, P, C)
@@ -168,6 +197,19 @@ class SetAbstractionMSG(nnx.Module):
       grouped = jnp.concatenate([offsets, grouped], axis=-1)
     out = mlp(grouped, pairs.weight)  # (B, P, C')
     pool = lambda v, p: segment_groups.segment_max_pool(v, p, s)
+    return jax.vmap(pool)(out, pairs)
+
+  def _knn_segment_scale(self, xyz, features, centres, idx, mlp) -> jax.Array:
+    """One kNN scale on packed pairs (idx (B, S, k)): (B, S, out) as 'knn_dense' gives."""
+    s, k = idx.shape[1:]
+    pairs = jax.vmap(segment_groups.knn_pairs)(idx)
+    grouped = jnp.take_along_axis(features, pairs.neighbour[..., None], axis=1)  # (B, P, C)
+    if self.use_xyz:
+      offsets = jnp.take_along_axis(xyz, pairs.neighbour[..., None], axis=1)
+      grouped = jnp.concatenate([offsets - jnp.repeat(centres, k, axis=1), grouped], axis=-1)
+    # Every pair once, every weight 1: plain batch statistics over the P rows are the table's.
+    out = mlp(grouped)  # (B, P, C')
+    pool = lambda v, p: segment_groups.segment_max_pool(v, p, s, sorted_centres=True)
     return jax.vmap(pool)(out, pairs)
 
 
@@ -213,16 +255,19 @@ class PointNet2MSG(nnx.Module):
       in_features: per-point input feature width (RGB: 3; VI-Net's t/s net: 6 = xyz + rgb).
       use_xyz: concatenate neighbour-minus-centre offsets to the grouped features.
       npoints: centres per SA level (FPS), non-increasing.
-      radii: ball-query radii per SA level, one per scale (in the units of `xyz`).
-      nsamples: neighbours per scale, shared by all levels.
+      radii: ball-query radii per SA level, one per scale (in the units of `xyz`); not read by
+        the kNN groupings.
+      nsamples: neighbours per scale, shared by all levels (kNN: k, at most the points of
+        every level's input).
       sa_mlps: MLP widths per SA level (the same for each scale).
       fp_mlps: MLP widths per FP level, FP1 (to the input points) first.
       fps_skip_sq_norm: FPS never picks points with squared norm <= this (AG-Pose's / DPDN's
-        kernel: 1e-3, in the units of `xyz`); None disables it (VI-Net's kernel). ColorPointNet++
-        keeps it, the t/s net does not (`config.model.*.fps_skip_origin`); see
-        `pointops.farthest_point_sample`.
-      grouping: 'dense' (padded (S, k) table, max over k) or 'segment' (exact pairs,
-        `segment_max`); the same function, see the module docstring.
+        kernel: 1e-3, in the units of `xyz`); None disables it (VI-Net's kernel, the one of
+        this layer table; the paper configs' choice for both networks,
+        `config.model.*.fps_skip_origin`); see `pointops.farthest_point_sample`.
+      grouping: ball query as 'dense' (padded (S, k) table, max over k) or 'segment' (exact
+        pairs, `segment_max`), the same function; kNN as 'knn' (pairs, `segment_max`) or
+        'knn_dense' (top-k table, max over k), the same function. See the module docstring.
       rngs: parameter initialisation.
     """
     levels = len(npoints)
