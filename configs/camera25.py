@@ -7,6 +7,10 @@ Run:
   python train.py --config configs/camera25.py --config.data.root=data/NOCS \
       --config.model.dinov2.checkpoint=weights/dinov2_vits14_pretrain.pth
   python evaluate.py --workdir workdirs/camera25
+The t/s network as VI-Net trains it (the two-step recipe of configs/real275.py): first
+`--config configs/camera25.py:stage=ts`, then the command above with
+`--config.train.ts_from=workdirs/camera25-stage=ts`. `configs/camera25.py:plus`: this project's own
+improvements (docs/decisions.md).
 
 Test detections are the Mask R-CNN segmentation results of the NOCS / DPDN family (paper
 §4.1), read from data/NOCS/segmentation_results/CAMERA25 (the folder VI-Net and AG-Pose read:

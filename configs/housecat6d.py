@@ -7,6 +7,10 @@ Run:
   python train.py --config configs/housecat6d.py --config.data.root=data/HouseCat6D \
       --config.model.dinov2.checkpoint=weights/dinov2_vits14_pretrain.pth
   python evaluate.py --workdir workdirs/housecat6d
+The t/s network as VI-Net trains it (the two-step recipe of configs/real275.py): first
+`--config configs/housecat6d.py:stage=ts`, then the command above with
+`--config.train.ts_from=workdirs/housecat6d-stage=ts`. `configs/housecat6d.py:plus`: this project's own
+improvements (docs/decisions.md).
 
 Test detections are the ground-truth instance masks (`instance/` images, score 1), as
 AG-Pose's HouseCat6D test loader (provider/housecat6d_dataset.py TestDataset) and the

@@ -3,10 +3,17 @@
 Every choice of this paper path, with the paper's words or the predecessor file it follows and
 the switch that changes it, is tabled in docs/fidelity.md.
 
-Run:
+Run, as VI-Net trains its two networks (docs/fidelity.md, Training): the t/s network alone
+(no rotation network, no DINOv2; VI-Net's batch 128), then the rotation network on it, frozen:
+  python train.py --config configs/real275.py:stage=ts --config.data.root=data/NOCS
   python train.py --config configs/real275.py --config.data.root=data/NOCS \
-      --config.model.dinov2.checkpoint=weights/dinov2_vits14_pretrain.pth
+      --config.model.dinov2.checkpoint=weights/dinov2_vits14_pretrain.pth \
+      --config.train.ts_from=workdirs/real275-stage=ts
   python evaluate.py --workdir workdirs/real275
+Without --config.train.ts_from the second command trains both networks jointly (batch 64).
+
+This project's own improvements over the paper are the variant `configs/real275.py:plus`
+(docs/decisions.md, "The plus variant").
 
 Each ablation of the paper is one named switch away (docs/ablations.md lists them), e.g. the
 L2 loss row, trained into workdirs/real275-loss=l2:

@@ -48,6 +48,12 @@ def get_config(arg=None):
   m.point_backbone = "none"
   m.nocs_head = "per_class"
   m.class_embedding = True
+  # The CPU recipe's own choices, pinned where the paper configs' defaults differ (they hold the
+  # paper's: docs/fidelity.md): the anchor-Fourier start, and for the ColorPointNet++ ablation
+  # rows AG-Pose's FPS near-origin skip with ball-query grouping, as this recipe was measured.
+  m.pos_embed_init = "anchor_fourier"
+  m.pointnet2.fps_skip_origin = True
+  m.pointnet2.grouping = "dense"
   m.width = 64
   m.num_layers = 2
   m.num_heads = 4

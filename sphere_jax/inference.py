@@ -242,6 +242,11 @@ class Predictor(ImagePoser):
     from sphere_jax.models import functional
 
     config = config_lib.read_config(workdir) if config is None else config
+    if config.train.get("stage", "both") == "ts":
+      raise ValueError(
+        f"{workdir}: a t/s-only run (train.stage='ts') has no rotation network to estimate "
+        f"poses with; train one on it with --config.train.ts_from={workdir} and use that workdir"
+      )
     # The frozen DINOv2 comes from the checkpoint (TrainState.frozen), not the .pth the run was
     # trained from: a copied workdir evaluates without it.
     model_def, abstract = functional.abstract_model(config.model)

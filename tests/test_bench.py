@@ -12,9 +12,16 @@ from sphere_jax.models import dinov2
 
 def test_variants_set_exactly_the_speed_switches():
   base = config_lib.load_config_file("configs/real275.py")
-  assert not base.model.scan_layers and base.model.pointnet2.grouping == "dense"  # the defaults
+  assert not base.model.scan_layers and base.model.tsnet.grouping == "dense"  # the defaults
   old = old_new.variant_config(base, "old")
-  assert old.to_dict() == base.to_dict()  # 'old' is today's default
+  # 'old' is the paper config with ball query in ColorPointNet++ too (the paper's: kNN).
+  assert base.model.pointnet2.grouping == "knn" and old.model.pointnet2.grouping == "dense"
+  old.model.pointnet2.grouping = "knn"
+  assert old.to_dict() == base.to_dict()
+  for name in ("knn", "knn_dense"):
+    v = old_new.variant_config(base, name)
+    assert v.model.pointnet2.grouping == v.model.tsnet.grouping == name
+    assert not v.model.scan_layers
   seg = old_new.variant_config(base, "segment")
   assert not seg.model.scan_layers
   assert seg.model.pointnet2.grouping == seg.model.tsnet.grouping == "segment"
@@ -23,7 +30,7 @@ def test_variants_set_exactly_the_speed_switches():
   assert scan.model.pointnet2.grouping == scan.model.tsnet.grouping == "dense"
   # Nothing else changes, and the input is left alone (copies).
   changed = {"scan_layers", "pointnet2", "tsnet"}
-  for name in ("scan", "segment"):
+  for name in ("scan", "segment", "knn", "knn_dense"):
     v = old_new.variant_config(base, name)
     assert {k for k in base.model if v.model[k] != base.model[k]} <= changed
     assert {k for k in base if k != "model" and v[k] != base[k]} == set()

@@ -145,6 +145,10 @@ def test_each_switch_sets_the_field_it_claims_and_only_that():
     "layers=0": {"model.num_layers": 0},
     "attention=chunked": {"model.attention": "chunked"},
     "head=shared": {"model.nocs_head": "shared"},
+    "grouping=dense": {"model.pointnet2.grouping": "dense"},
+    "ts_grouping=knn": {"model.tsnet.grouping": "knn"},
+    "pos_embed=anchor_fourier": {"model.pos_embed_init": "anchor_fourier"},
+    "class_embed=true": {"model.class_embedding": True},
   }
   assert {arg.split("=")[0] for arg in want} == set(variants.SWITCHES)
   flat_base = _flatten(base.to_dict())
@@ -183,7 +187,10 @@ def test_the_tiny_preset_and_a_switch_compose_and_name_the_workdir():
   [
     ("loss", "expected name=value pairs"),
     ("loss=l2,,grid=healpix", "expected name=value pairs"),
-    ("lr=0.1", "unknown name 'lr'.*known: loss, grid"),
+    ("lr=0.1", "unknown name 'lr'.*known: loss, grid.*size, plus"),
+    ("plus=true", "unknown name 'plus'"),
+    ("plus,loss=l2,plus", "'plus' is given twice"),
+    ("stage=rotation", r"stage='rotation': expected one of ts"),
     ("model.nside=4", r"set single fields with --config\.a\.b=value"),
     ("loss=l2,loss=l1", "'loss' is given twice"),
     ("layers=3", r"layers='3': expected one of 0\|2\|4\|6\|8"),
@@ -307,3 +314,76 @@ def test_any_set_of_switches_sets_exactly_its_fields(data):
   if pairs:
     want["workdir"] = f"workdirs/default-{arg}"
   assert changed == want
+
+
+def _changed(arg, base="real275.py"):
+  """{field: value} where `FILE:arg` differs from FILE, the workdir left out."""
+  path = os.path.join(REPO, "configs", base)
+  flat_base = _flatten(config_lib.load_config_file(path).to_dict())
+  config = config_lib.load_config_file(f"{path}:{arg}")
+  got = {k: v for k, v in _flatten(config.to_dict()).items() if flat_base[k] != v}
+  return got, got.pop("workdir")
+
+
+def test_plus_is_the_projects_improvements_and_composes():
+  assert _changed("plus") == (
+    {"model.pos_embed_init": "anchor_fourier", "model.class_embedding": True},
+    "workdirs/real275-plus",
+  )
+  # A switch beside it wins (whatever the order); it names the workdir in the arg's order.
+  got, workdir = _changed("pos_embed=trunc_normal,plus,loss=l2")
+  assert got == {"model.class_embedding": True, "loss.name": "l2"}
+  assert workdir == "workdirs/real275-pos_embed=trunc_normal,plus,loss=l2"
+  # The CPU recipe already holds both improvements: plus changes nothing there.
+  assert _changed("plus", "synthetic.py")[0] == {}
+
+
+def test_fidelity_lists_every_field_where_plus_differs():
+  with open(os.path.join(REPO, "docs", "fidelity.md")) as f:
+    text = f.read()
+  section = text[text.index("## The `plus` variant") :]
+  for name in ("real275.py", "camera25.py", "housecat6d.py"):
+    for field in _changed("plus", name)[0]:
+      assert f"`{field}`" in section, (name, field)
+
+
+def test_every_field_of_the_paper_configs_is_cited_in_fidelity():
+  """docs/fidelity.md names every field the paper configs hold (`a.b.c`, or a group as
+  `a.b.*`), each in a row that gives the paper's words or the predecessor file."""
+  with open(os.path.join(REPO, "docs", "fidelity.md")) as f:
+    named = set(re.findall(r"`([a-z0-9_.]+(?:\.\*)?)`", f.read()))
+  for name in ("real275.py", "camera25.py", "housecat6d.py"):
+    config = config_lib.load_config_file(os.path.join(REPO, "configs", name))
+    for field in _flatten(config.to_dict()):
+      parts = field.split(".")
+      groups = {".".join(parts[:i]) + ".*" for i in range(1, len(parts))}
+      assert field in named or groups & named, (name, field)
+
+
+def test_the_ts_stage_preset_is_vinets_first_step():
+  got, workdir = _changed("stage=ts")
+  assert got == {"train.stage": "ts", "train.batch_size": 128}  # VI-Net config/base.yaml bs
+  assert workdir == "workdirs/real275-stage=ts"
+  # `size=` shrinks what `stage=` sets, in either order.
+  for arg in ("stage=ts,size=tiny", "size=tiny,stage=ts"):
+    config = config_lib.load_config_file(os.path.join(REPO, "configs", f"synthetic.py:{arg}"))
+    assert (config.train.stage, config.train.batch_size) == ("ts", 8)
+  c = default_config()
+  c.train.stage, c.train.ts_from = "ts", "workdirs/real275-stage=ts"
+  with pytest.raises(ConfigError, match=r"train.ts_from='workdirs/real275-stage=ts': expected ''"):
+    validate(c)
+  c.train.stage, c.train.ts_from = "rotation", ""
+  with pytest.raises(ConfigError, match=r"train.stage='rotation': expected one of both\|ts"):
+    validate(c)
+
+
+def test_knn_grouping_needs_k_points_at_every_level():
+  c = default_config()
+  c.model.pointnet2.nsamples = (16, 200)  # SA4 groups from SA3's 128 centres
+  with pytest.raises(ConfigError) as e:
+    validate(c)
+  assert "model.pointnet2.nsamples=(16, 200): expected at most 128 with model.pointnet2." in str(
+    e.value
+  )
+  c.model.pointnet2.grouping = "dense"  # a ball query pads a short neighbourhood instead
+  validate(c)

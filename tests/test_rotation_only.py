@@ -1,9 +1,12 @@
-"""Tests of rotation-only training (`train.ts_from`, sphere_jax/train/shared_ts.py).
+"""Tests of rotation-only training (`train.ts_from`, sphere_jax/train/shared_ts.py) and of the
+t/s-only stage before it (`train.stage = 'ts'`): VI-Net's two-step recipe.
 
-The oracle for the mode is the full train step itself: the rotation branch trains on ground
+The oracle for each mode is the full train step itself: the rotation branch trains on ground
 truth t and s in both, so for the same parameters, batch and key its loss and its gradients
 must be those of a step that also trains the t/s network, while the t/s network's weights and
-statistics stay exactly as they came from the source workdir.
+statistics stay exactly as they came from the source workdir; the t/s-only step is the t/s
+half of the full step (the t/s network's parameters take no gradient from the rotation loss,
+and Adam updates each parameter from its own gradient alone).
 """
 
 import json
@@ -21,6 +24,8 @@ from sphere_jax.models import functional
 from sphere_jax.train import loop, resume, shared_ts
 from sphere_jax.train import state as state_lib
 from sphere_jax.train import step as step_lib
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 @pytest.fixture(scope="module")
@@ -162,7 +167,8 @@ def test_config_field_is_validated_and_fixed_on_resume(root):
 
 def _weights(workdir: str, step: int):
   config = config_lib.read_config(workdir)
-  _, abstract = functional.abstract_model(config.model)
+  rotation = state_lib.builds_rotation(config)
+  _, abstract = functional.abstract_model(config.model, rotation=rotation)
   sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
   target = checkpoint_reading.abstract_like(
     dict(zip(checkpoint_reading.WEIGHT_ENTRIES, abstract)), sharding
@@ -245,3 +251,56 @@ def test_a_study_table_names_the_frozen_ts_network_of_its_runs(tmp_path):
   assert table._ts_lines(found, 3) == [
     "Rotation-only: 1 of 3 runs on the frozen t/s network of `/b` step 8 (sha256 abababababab)."
   ]
+
+
+def test_a_ts_only_step_is_the_ts_half_of_the_full_step(root):
+  full = _config(root)
+  ts = _config(root, stage="ts")
+  model_def_f, state_f, opt_f = state_lib.create_train_state(full, state_lib.build_model(full))
+  model_def_t, state_t, opt_t = state_lib.create_train_state(ts, state_lib.build_model(ts))
+  # No rotation network and no DINOv2: the t/s network's weights are the whole state.
+  assert list(state_t.params) == ["ts"] and not jax.tree.leaves(state_t.frozen)
+  assert _size(state_t.params) == _size(state_f.params["ts"])
+  state_t = shared_ts.with_ts(state_t, state_f.params["ts"], state_f.batch_stats["ts"])
+
+  batch = train_worker.pipeline_batches(root, 1)[0]
+  step_f = step_lib.make_train_step(model_def_f, opt_f, full, donate=False)
+  step_t = step_lib.make_train_step(model_def_t, opt_t, ts, donate=False)
+  (new_f, metrics_f), (new_t, metrics_t) = step_f(state_f, batch), step_t(state_t, batch)
+  new_f, new_t = jax.device_get((new_f, new_t))
+  assert "corr" not in metrics_t and "nocs_angle_deg" not in metrics_t
+  for term in ("t", "s"):
+    np.testing.assert_allclose(metrics_t[term], metrics_f[term], rtol=1e-6)
+  np.testing.assert_allclose(metrics_t["loss"], metrics_t["t"] + metrics_t["s"], rtol=1e-6)
+  _assert_trees(new_t.params["ts"], new_f.params["ts"], rtol=1e-4, atol=1e-7)
+  _assert_trees(new_t.batch_stats["ts"], new_f.batch_stats["ts"], rtol=1e-5, atol=1e-7)
+  assert any(np.any(a != b) for a, b in zip(jax.tree.leaves(new_t.params["ts"]),
+                                            jax.tree.leaves(state_t.params["ts"])))  # fmt: skip
+
+
+def test_the_two_step_recipe_runs_end_to_end(root, tmp_path):
+  """configs/synthetic.py:size=tiny,stage=ts, then a rotation run on its frozen t/s network."""
+  from sphere_jax.inference import Predictor
+
+  def load(arg, **train):
+    config = config_lib.load_config_file(os.path.join(REPO, "configs", f"synthetic.py:{arg}"))
+    config.data.root, config.data.records = root, ""
+    config.train.update(train)
+    return config
+
+  ts = load("size=tiny,stage=ts", num_steps=4)
+  assert (ts.train.stage, ts.train.batch_size) == ("ts", 8)  # the preset's batch, shrunk
+  step1, step2 = str(tmp_path / "stage_ts"), str(tmp_path / "rotation")
+  loop.train(ts, step1, progress=False)
+  with open(os.path.join(step1, "metrics.jsonl")) as f:
+    rows = [json.loads(line) for line in f]
+  assert rows and all("t" in r and "s" in r and "corr" not in r for r in rows)
+  with pytest.raises(ValueError, match=r"t/s-only run .* --config.train.ts_from="):
+    Predictor.from_checkpoint(step1)  # no rotation network to estimate poses with
+
+  rotation = load("size=tiny", num_steps=4, ts_from=step1)
+  loop.train(rotation, step2, progress=False)
+  src, got = _weights(step1, 4), _weights(step2, 4)
+  _assert_trees(got["params"]["ts"], src["params"]["ts"])
+  _assert_trees(got["batch_stats"]["ts"], src["batch_stats"]["ts"])
+  Predictor.from_checkpoint(step2)  # a workdir evaluate.py reads as any other

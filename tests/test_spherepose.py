@@ -215,7 +215,7 @@ def test_the_rotation_network_takes_plain_values_and_the_builder_maps_the_config
     max_radius=0.6, use_rgb=True, use_radius=True, crop_size=224, image_backbone=None,
     image_dim=0, point_backbone=None, ppf_spec=None, width=16, num_layers=1, num_heads=4,
     mlp_ratio=4, attention="softmax", attention_chunk=512, attention_implementation="",
-    pos_embed_init="anchor_fourier", scan_layers=False, num_classes=6, per_class_head=False,
+    pos_embed_init="trunc_normal", scan_layers=False, num_classes=6, per_class_head=False,
     class_embedding=False, dtype=jnp.float32, rngs=nnx.Rngs(0),
   )  # fmt: skip
   built = build.rotation_model(cfg, rngs=nnx.Rngs(0))

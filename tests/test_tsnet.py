@@ -183,9 +183,9 @@ def _origin_is_centre(fps_skip_sq_norm):
 
 
 def test_fps_near_origin_rule_per_network():
-  # VI-Net's kernel (this network's) has `if (mag <= 1e-3) continue;` commented out: the point
-  # at the centroid can be a centre. ColorPointNet++ (the rotation branch) keeps AG-Pose's /
-  # DPDN's skip: the origin never is. Both as the config's defaults build them.
+  # VI-Net's kernel has `if (mag <= 1e-3) continue;` commented out: the point at the centroid
+  # can be a centre. Both networks are VI-Net's PointNet2MSG layout, so the paper configs (the
+  # schema) build both with VI-Net's rule; AG-Pose's / DPDN's skip is one switch per network.
   from sphere_jax.config import model_config
   from sphere_jax.models import build as build_lib
 
@@ -194,27 +194,40 @@ def test_fps_near_origin_rule_per_network():
   model = nnx.eval_shape(lambda: build_lib.pose_model(cfg, rngs=nnx.Rngs(0, dropout=1)))
   ts_rule = {sa.fps_skip_sq_norm for sa in model.ts.backbone.sa}
   rot_rule = {sa.fps_skip_sq_norm for sa in model.rotation.point_backbone.sa}
-  assert ts_rule == {None} and rot_rule == {1e-3}
+  assert ts_rule == {None} and rot_rule == {None}
   assert _origin_is_centre(None) and not _origin_is_centre(1e-3)
-  # The switch turns the t/s net's skip on.
+  # The switch turns each network's skip on.
   cfg.tsnet.fps_skip_origin = True
-  cfg.pointnet2.fps_skip_origin = False
   model = nnx.eval_shape(lambda: build_lib.pose_model(cfg, rngs=nnx.Rngs(0, dropout=1)))
   assert {sa.fps_skip_sq_norm for sa in model.ts.backbone.sa} == {1e-3}
   assert {sa.fps_skip_sq_norm for sa in model.rotation.point_backbone.sa} == {None}
-  assert {sa.grouping for sa in model.ts.backbone.sa} == {"dense"}
+  cfg.pointnet2.fps_skip_origin = True
+  model = nnx.eval_shape(lambda: build_lib.pose_model(cfg, rngs=nnx.Rngs(0, dropout=1)))
+  assert {sa.fps_skip_sq_norm for sa in model.rotation.point_backbone.sa} == {1e-3}
 
 
 def test_the_config_grouping_reaches_both_pointnets():
+  # The paper configs: kNN in ColorPointNet++ (the paper's text), ball query in the t/s net
+  # (VI-Net's PN2); every grouping is one field per network.
   from sphere_jax.config import model_config
   from sphere_jax.models import build as build_lib
 
   cfg = model_config()
   cfg.image_features = "none"
-  cfg.tsnet.grouping = "segment"
   model = nnx.eval_shape(lambda: build_lib.pose_model(cfg, rngs=nnx.Rngs(0, dropout=1)))
-  assert {sa.grouping for sa in model.ts.backbone.sa} == {"segment"}
-  assert {sa.grouping for sa in model.rotation.point_backbone.sa} == {"dense"}
-  cfg.pointnet2.grouping = "segment"
+  assert {sa.grouping for sa in model.ts.backbone.sa} == {"dense"}
+  assert {sa.grouping for sa in model.rotation.point_backbone.sa} == {"knn"}
+  cfg.tsnet.grouping, cfg.pointnet2.grouping = "knn_dense", "segment"
   model = nnx.eval_shape(lambda: build_lib.pose_model(cfg, rngs=nnx.Rngs(0, dropout=1)))
+  assert {sa.grouping for sa in model.ts.backbone.sa} == {"knn_dense"}
   assert {sa.grouping for sa in model.rotation.point_backbone.sa} == {"segment"}
+
+
+def test_knn_tsnet_votes_from_its_k_nearest():
+  """The t/s net under kNN grouping: finite outputs, and other than under ball query (the
+  neighbourhoods differ; the equality of its layouts is tested in test_pointnet2.py)."""
+  knn = TSNet(NUM_CLASSES, **SMALL, grouping="knn", rngs=nnx.Rngs(0, dropout=1))
+  knn.eval()
+  (got, _), (ball, _) = run(knn, POINTS, RGB, CATEGORY), run(MODEL, POINTS, RGB, CATEGORY)
+  assert np.all(np.isfinite(got.translation)) and np.all(np.isfinite(got.size))
+  assert np.abs(np.asarray(got.size) - np.asarray(ball.size)).max() > 1e-4

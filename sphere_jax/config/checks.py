@@ -21,8 +21,9 @@ CHOICES = {
   "data.draw": ("image", "instance"),  # data.pipeline.DRAW_MODES
   "augment.rgb_noise": ("all", "synthetic", "none"),  # data.augment.RGB_NOISE_MODES
   # models.pointnet2 grouping; data.synthetic.hard.DIFFICULTIES
-  "model.pointnet2.grouping": ("dense", "segment"),
-  "model.tsnet.grouping": ("dense", "segment"),
+  "model.pointnet2.grouping": ("dense", "segment", "knn", "knn_dense"),
+  "model.tsnet.grouping": ("dense", "segment", "knn", "knn_dense"),
+  "train.stage": ("both", "ts"),  # train.state.STAGES
   "data.synthetic.difficulty": ("standard", "hard"),
 }
 _POSITIVE_INTS = (
@@ -167,6 +168,12 @@ def config_problems(config) -> list[str]:
   check("model.tsnet.head_mlp", lambda v: _int_tuple(v, length=2), "2 positive integers")
   for net in ("model.pointnet2", "model.tsnet"):
     problems += _pointnet_problems(config, net)
+    problems += _knn_problems(config, net)
+  if _get(config, "train.stage") == "ts" and _get(config, "train.ts_from") not in ("", _MISSING):
+    problems.append(
+      f"train.ts_from={_get(config, 'train.ts_from')!r}: expected '' with train.stage='ts' (a "
+      "t/s-only run trains the t/s network; ts_from gives a rotation run a trained one)"
+    )
   # The hard split corrupts depth its own way (data/synthetic/hard.py).
   if (
     _get(config, "data.synthetic.difficulty") == "hard"
@@ -211,6 +218,29 @@ def _pointnet_problems(config, net: str) -> list[str]:
         )
         break
   return problems
+
+
+_KNN = ("knn", "knn_dense")
+
+
+def _knn_problems(config, net: str) -> list[str]:
+  """kNN grouping takes k = nsamples[j] of every level's input points (no padding exists)."""
+  grouping, npoints, nsamples = (_get(config, f"{net}.{k}") for k in ("grouping", "npoints",
+                                                                      "nsamples"))  # fmt: skip
+  num_points = _get(config, "data.num_points")
+  if grouping not in _KNN or not (_int_tuple(npoints) and npoints and _int_tuple(nsamples)):
+    return []
+  if not nsamples or not (_is_int(num_points) and num_points > 0):
+    return []  # (a bad data.num_points is its own problem)
+  inputs = (num_points, *npoints[:-1])  # the points each level groups from
+  k = max(nsamples)
+  if min(inputs) < k:
+    return [
+      f"{net}.nsamples={nsamples!r}: expected at most {min(inputs)} with {net}.grouping="
+      f"{grouping!r} (k nearest of each level's input points: data.num_points, then "
+      f"{net}.npoints={npoints!r})"
+    ]
+  return []
 
 
 def validate(config) -> None:

@@ -24,11 +24,16 @@ CONFIG_JSON = "config.json"
 # Fields whose default changed meaning after workdirs were written without them: the value
 # those older workdirs were built with. Any other missing field takes the schema default,
 # which is what older code built (`model.tsnet.head_mlp`, `model.nocs_head`,
-# `model.class_embedding`, grouping 'dense', difficulty 'standard'), or only a starting value
-# that the restored parameters replace (`model.pos_embed_init`).
+# `model.class_embedding`, `model.tsnet.grouping` 'dense', `train.stage` 'both', difficulty
+# 'standard'), or only a starting value that the restored parameters replace
+# (`model.pos_embed_init`).
 LEGACY_VALUES = {
   # The encoder blocks were an unrolled loop (parameters per block, not stacked for nnx.scan).
   "model.scan_layers": False,
+  # ColorPointNet++ grouped by ball query before kNN became the paper configs' grouping...
+  "model.pointnet2.grouping": "dense",
+  # ... and its FPS skipped near-origin points (AG-Pose's kernel) before the field existed.
+  "model.pointnet2.fps_skip_origin": True,
 }
 
 

@@ -2,7 +2,10 @@
 
 `configs/*.py` files start from `default_config()` and override what they change, so one
 place documents every switch (docs/decisions.md#the-model). Each paper ablation is one field
-here; `variants.SWITCHES` names them for `--config FILE:name=value`.
+here; `variants.SWITCHES` names them for `--config FILE:name=value`. The defaults hold only the
+paper's choices and, where it is silent, its predecessors' (every field cited in
+docs/fidelity.md); the project's own improvements are the named variant `plus`
+(`variants.plus`, `configs/real275.py:plus`).
 """
 
 import ml_collections
@@ -62,24 +65,30 @@ def model_config() -> ml_collections.ConfigDict:
   m.dinov2.num_heads = 6
   m.crop_size = 224
 
-  # PointNet++ MSG (docs/conventions.md#pointnet). The rotation branch sees points divided by
-  # the box diagonal (objects of ~0.2 m diagonal grow ~5x), so VI-Net's metric radii
-  # (0.01..0.16 m, kept for the t/s net below) are scaled by 5 into normalised units. The paper
-  # does not give them.
+  # PointNet++ MSG (docs/conventions.md#pointnet), VI-Net's `PointNet2MSG` layer table
+  # (model/module.py). The radii serve the ball-query groupings only: the rotation branch sees
+  # points divided by the box diagonal (objects of ~0.2 m diagonal grow ~5x), so VI-Net's
+  # metric radii (0.01..0.16 m, kept for the t/s net below) are scaled by 5 into normalised
+  # units. The paper gives none (its grouping is kNN, below).
   m.pointnet2 = ml_collections.ConfigDict()
   m.pointnet2.npoints = (512, 256, 128, 64)
   m.pointnet2.radii = ((0.05, 0.1), (0.1, 0.2), (0.2, 0.4), (0.4, 0.8))
   m.pointnet2.nsamples = (16, 32)
   m.pointnet2.sa_mlps = ((16, 16, 32), (32, 32, 64), (64, 64, 128), (128, 128, 256))
   m.pointnet2.fp_mlps = ((256, 256), (256, 256), (256, 256), (512, 512))  # FP1..FP4
-  # FPS never picks a point with squared norm <= 1e-3 (after the first): AG-Pose's and DPDN's
-  # pointnet2 kernel `if (mag <= 1e-3) continue;` (model/pointnet2/_ext_src/src/sampling_gpu.cu),
-  # the code family ColorPointNet++ comes from. False: every point is eligible (VI-Net's kernel).
-  m.pointnet2.fps_skip_origin = True
-  # Ball-query grouping: dense (an (S, K) neighbour table gathered at once, as the CUDA kernel
-  # of the predecessors' pointnet2 `_ext_src`) | segment (the same neighbours gathered per
-  # segment: the same numbers, less memory on large clouds).
-  m.pointnet2.grouping = "dense"
+  # False: every point is eligible for FPS, VI-Net's kernel (lib/pointnet2/_ext_src/src/
+  # sampling_gpu.cu has `// if (mag <= 1e-3) continue;` commented out), the kernel of the
+  # layout ColorPointNet++ is (VI-Net's PointNet2MSG with dim_in=3, use_xyz=False: its 1,389,664
+  # parameters). True: AG-Pose's and DPDN's kernel, which never picks a point with squared norm
+  # <= 1e-3 after the first (model/pointnet2/_ext_src/src/sampling_gpu.cu).
+  m.pointnet2.fps_skip_origin = False
+  # Grouping (models/pointnet2.py): knn (the paper's: "the kNN operation employed in the
+  # grouping and interpolation processes", method section and appendix; k = nsamples per
+  # scale, packed pairs pooled with segment ops) | knn_dense (the same neighbours as a top-k
+  # table, the same numbers) | dense (ball query as the predecessors' CUDA kernel, an (S, k)
+  # padded table) | segment (the same ball query as exact pairs with segment ops, the same
+  # numbers as dense).
+  m.pointnet2.grouping = "knn"
 
   # Spherical Transformer encoder.
   m.width = 128  # C
@@ -89,16 +98,19 @@ def model_config() -> ml_collections.ConfigDict:
   m.attention = "softmax"  # softmax | chunked | linear
   m.attention_chunk = 512  # query chunk for the memory-efficient path
   m.attention_implementation = ""  # '' (XLA einsums) | xla | cudnn (jax.nn.dot_product_attention)
-  # Initial value of the learnable (M, C) position embedding (the paper leaves it open):
-  # anchor_fourier (random Fourier features of the anchor directions: neighbouring cells start
-  # alike, so empty cells learn from their neighbours sooner) | trunc_normal (ViT-style).
-  m.pos_embed_init = "anchor_fourier"
+  # Initial value of the learnable (M, C) position embedding (the paper gives none):
+  # trunc_normal (std 0.02, as the paper's own ViT initialises its learnable position embedding:
+  # DINOv2 dinov2/models/vision_transformer.py init_weights) | anchor_fourier (this project's:
+  # random Fourier features of the anchor directions, so neighbouring cells start alike and
+  # empty cells learn from their neighbours sooner; the `plus` variant).
+  m.pos_embed_init = "trunc_normal"
   # NOCS head: per_class (3 outputs per category, gathered by class id: DPDN
   # `model/modules.py`, AG-Pose `model/Net_modules.py`, which the paper follows for the NOCS
   # predictor; the paper configs set it) | shared (one head for all categories). The schema
   # default stays 'shared' because workdirs written before the field existed used it.
   m.nocs_head = "shared"
-  m.class_embedding = False  # add a learned class embedding to every cell token
+  # Add a learned class embedding to every cell token (this project's; the `plus` variant).
+  m.class_embedding = False
   # Run the L encoder blocks as one `nnx.scan` over stacked parameters (one block compiled
   # once) rather than an unrolled Python loop (L copies in the compiled program). Off: on
   # XLA:CPU the scan compiled no faster and stepped ~1.1x slower with more temp memory
@@ -119,7 +131,9 @@ def model_config() -> ml_collections.ConfigDict:
   # sampling_gpu.cu); on centred metric points it would exclude everything within 3.2 cm of
   # the centroid.
   m.tsnet.fps_skip_origin = False
-  m.tsnet.grouping = "dense"  # dense | segment, as model.pointnet2.grouping
+  # Ball query as VI-Net's PN2 (model/PN2.py passes these metric radii to its PointNet2MSG):
+  # dense | segment | knn | knn_dense, as model.pointnet2.grouping.
+  m.tsnet.grouping = "dense"
   return m
 
 
@@ -166,7 +180,10 @@ def default_config() -> ml_collections.ConfigDict:
   c.augment.translation = 0.02
   c.augment.scale = (0.8, 1.2)
   c.augment.point_jitter = 0.001
-  c.augment.color_jitter = (0.2, 0.2, 0.2, 0.05)
+  # (brightness, contrast, saturation, hue): AG-Pose provider/nocs_dataset.py and
+  # provider/housecat6d_dataset.py `transforms.ColorJitter(0.4, 0.4, 0.4, 0.3)`, the image path's
+  # predecessor (VI-Net provider/dataset.py has (0.2, 0.2, 0.2, 0.05)).
+  c.augment.color_jitter = (0.4, 0.4, 0.4, 0.3)
   # The t/s network's augmentation, VI-Net mode 'ts' (provider/dataset.py): per-object-axis
   # scale of points and size label (1, 1 turns it off), then a shift of the re-centred points
   # and of the translation label by U(+-ts_shift)^3 m (0 turns it off); drawn in the train step.
@@ -204,8 +221,14 @@ def default_config() -> ml_collections.ConfigDict:
   c.train.keep_checkpoints = 3
   # Also write the logged scalars as TensorBoard event files beside metrics.jsonl.
   c.train.tensorboard = False
+  # Which networks a run builds and trains: both (the rotation network, and the t/s network
+  # unless `ts_from` names one) | ts (the t/s network alone: no rotation network, no DINOv2;
+  # VI-Net trains it so, `train.py --mode ts`; the `stage=ts` variant, step 1 of the paper
+  # configs' recipe).
+  c.train.stage = "both"
   # Rotation-only training (train/shared_ts.py): '' trains both networks; a finished training
-  # workdir gives this run its t/s network, frozen (no t/s forward, loss or optimizer state).
+  # workdir (a `stage=ts` run, or any run with the same t/s network) gives this run its t/s
+  # network, frozen (no t/s forward, loss or optimizer state): step 2 of the recipe.
   c.train.ts_from = ""
 
   c.eval = ml_collections.ConfigDict()

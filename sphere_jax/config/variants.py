@@ -1,11 +1,14 @@
 """Named variants of a config: `--config FILE:name=value[,name=value...]`, no copied files.
 
 Each config file's `get_config(arg=None)` ends in `apply(config, arg)`. `arg` holds
-comma-separated `name=value` pairs; a name is
+comma-separated items; an item is
 
 - a paper ablation switch (`SWITCHES`: the one table of them, rendered by `markdown_table`
   into docs/ablations.md), which sets one schema field, e.g. `loss=l2` -> `loss.name = "l2"`;
-- a size preset (`size=tiny|quick`, `PRESETS`), which shrinks every size of the config.
+- a preset (`PRESETS`): `stage=ts` (step 1 of the paper configs' two-step recipe: the t/s
+  network alone, VI-Net's way) or `size=tiny|quick`, which shrinks every size of the config;
+- a bare name (`NAMED`): `plus`, this project's own improvements over the paper (the paper
+  configs hold only the paper's and its predecessors' choices), e.g. `configs/real275.py:plus`.
 
 Dotted field paths (`model.nside=4`) are refused here: absl's `--config.model.nside=4` is the
 one way to set a single field, and a variant's name stays one of a short, listed set (it also
@@ -43,7 +46,47 @@ SWITCHES = {
   "layers": Switch("model.num_layers", "encoder-depth table (L)", ("0", "2", "4", "6", "8")),
   "attention": Switch("model.attention", "not in the paper: attention kernels"),
   "head": Switch("model.nocs_head", "not in the paper: NOCS head per class or shared"),
+  "grouping": Switch(
+    "model.pointnet2.grouping",
+    "not a paper table: ColorPointNet++ grouping, kNN (the paper's text) or ball query",
+  ),
+  "ts_grouping": Switch(
+    "model.tsnet.grouping", "not a paper table: t/s net grouping, ball query (VI-Net's) or kNN"
+  ),
+  "pos_embed": Switch(
+    "model.pos_embed_init", "not in the paper: position-embedding start (`plus`: anchor_fourier)"
+  ),
+  "class_embed": Switch(
+    "model.class_embedding", "not in the paper: class embedding (`plus`: true)", _BOOL
+  ),
 }
+
+
+def plus(c: ml_collections.ConfigDict) -> None:
+  """This project's own improvements over the paper (docs/decisions.md, "The plus variant").
+
+  The paper configs hold only the paper's and its predecessors' choices; each change here was
+  measured better on the CPU default (README "Results", docs/decisions.md), where the rotation
+  network has no DINOv2, and is not known to help at the paper's scale.
+  """
+  c.model.pos_embed_init = "anchor_fourier"  # neighbouring cells start alike
+  c.model.class_embedding = True  # the category told to every cell token
+
+
+NAMED = {"plus": plus}
+
+
+def ts_stage(c: ml_collections.ConfigDict) -> None:
+  """Step 1 of VI-Net's recipe: the t/s network trained alone (VI-Net `train.py --mode ts`).
+
+  No rotation network (and so no DINOv2) is built; the batch is VI-Net's 128
+  (`config/base.yaml` `train_dataloader.bs`, shared by its two modes) and the schedule stays the
+  base's, which for the paper configs is VI-Net's (the same file: Adam lr 1e-3, betas (0.5,
+  0.999), eps 1e-6, WarmupCosineLR over 200K iterations with a 2000-iteration warm-up). Step 2 is
+  the rotation run on this run's frozen t/s network: `--config.train.ts_from=<this workdir>`.
+  """
+  c.train.stage = "ts"
+  c.train.batch_size = 128
 
 
 def tiny(c: ml_collections.ConfigDict) -> None:
@@ -94,25 +137,32 @@ def quick(c: ml_collections.ConfigDict) -> None:
   m.pointnet2.nsamples = (8, 16)
 
 
-PRESETS = {"size": {"tiny": tiny, "quick": quick}}
+# Applied in this order whatever the arg's order, so `size=` shrinks what `stage=` set.
+PRESETS = {"stage": {"ts": ts_stage}, "size": {"tiny": tiny, "quick": quick}}
 
 
-def parse_arg(arg: str | None) -> list[tuple[str, str]]:
-  """'loss=l2,size=tiny' -> [('loss', 'l2'), ('size', 'tiny')]; None or '' -> [].
+def parse_arg(arg: str | None) -> list[tuple[str, str | None]]:
+  """'plus,loss=l2,size=tiny' -> [('plus', None), ('loss', 'l2'), ('size', 'tiny')]; None or
+  '' -> [].
 
   Raises:
-    ConfigError: a pair without '=', an unknown name (the known ones are listed), a name
-      given twice, or a value outside the name's choices.
+    ConfigError: a pair without '=' (other than a `NAMED` variant), an unknown name (the known
+      ones are listed), a name given twice, or a value outside the name's choices.
   """
   if not arg:
     return []
   pairs = []
   for text in arg.split(","):
     name, sep, value = (part.strip() for part in text.partition("="))
+    if name in NAMED and not sep:
+      if name in (n for n, _ in pairs):
+        raise checks.ConfigError(f"config arg {arg!r}: {name!r} is given twice")
+      pairs.append((name, None))
+      continue
     if not sep or not name or not value:
       raise checks.ConfigError(f"config arg {arg!r}: expected name=value pairs, got {text!r}")
     if name not in SWITCHES and name not in PRESETS:
-      known = ", ".join(list(SWITCHES) + list(PRESETS))
+      known = ", ".join(list(SWITCHES) + list(PRESETS) + list(NAMED))
       hint = " (set single fields with --config.a.b=value)" if "." in name else ""
       raise checks.ConfigError(f"config arg {arg!r}: unknown name {name!r}{hint}; known: {known}")
     if name in (n for n, _ in pairs):
@@ -139,17 +189,23 @@ def choices(name: str) -> tuple[str, ...]:
 def apply(config: ml_collections.ConfigDict, arg: str | None) -> ml_collections.ConfigDict:
   """`config` with the variants of `arg` applied (in place; returned for `return apply(c, arg)`).
 
-  Presets run first, so a switch given beside `size=` wins over what the preset sets.
+  Order, whatever the arg's: a `NAMED` variant, then the presets (`stage`, then `size`), then
+  the switches, so a switch given beside `plus` or `size=` wins over what they set.
   """
   pairs = parse_arg(arg)
-  for name, value in pairs:
-    if name in PRESETS:
-      PRESETS[name][value](config)
+  given = dict(pairs)
+  for name in NAMED:
+    if name in given:
+      NAMED[name](config)
+  for name in PRESETS:
+    if name in given:
+      PRESETS[name][given[name]](config)
   for name, value in pairs:
     if name in SWITCHES:
       _set(config, SWITCHES[name].field, value)
   if pairs:
-    config.workdir = f"{config.workdir}-{','.join(f'{n}={v}' for n, v in pairs)}"
+    items = (n if v is None else f"{n}={v}" for n, v in pairs)
+    config.workdir = f"{config.workdir}-{','.join(items)}"
   return config
 
 

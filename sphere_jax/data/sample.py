@@ -27,7 +27,9 @@ from sphere_jax.data.skips import SkipLog
 from sphere_jax.data.types import InstanceRecord, Sample
 
 # The test protocol keeps an instance when mask AND valid depth has more than this many pixels
-# (VI-Net / AG-Pose `TestDataset`: `np.sum(mask) > 16`). We apply it in training too.
+# inside its crop window (AG-Pose provider/nocs_dataset.py and Self-DPDN provider/dataset.py
+# `TestDataset`: `len(choose)>16`; VI-Net's counts the whole image, `np.sum(mask) > 16`). We
+# apply it in training too.
 MIN_VALID_PIXELS = 16
 
 # `get_bbox`: window side = (longest box side // 40 + 1) * 40, at most 440 px.

@@ -124,16 +124,18 @@ def ts_model(m: ml_collections.ConfigDict, *, rngs: nnx.Rngs) -> TSNet:
 
 
 def pose_model(
-  m: ml_collections.ConfigDict, *, rngs: nnx.Rngs, pretrained: bool = True
+  m: ml_collections.ConfigDict, *, rngs: nnx.Rngs, pretrained: bool = True, rotation: bool = True
 ) -> PoseModel:
   """The whole estimator of `config.model`, freshly initialised.
 
   pretrained=False skips reading `model.dinov2.checkpoint` (the ViT is randomly initialised):
   for a model whose every weight, the frozen DINOv2 included, is then restored from a training
-  checkpoint, so a copied workdir needs no .pth.
+  checkpoint, so a copied workdir needs no .pth. rotation=False builds the t/s network alone
+  (`PoseModel.rotation` is None: a `train.stage = 'ts'` run); its weights are not those the
+  same seed gives the t/s network of a whole model (the rotation network draws first).
   """
   if not pretrained and m.image_features == "dinov2" and m.dinov2.checkpoint:
     m = m.copy_and_resolve_references()
     m.dinov2.checkpoint = ""
-  rotation = rotation_model(m, rngs=rngs)
-  return PoseModel(rotation, ts_model(m, rngs=rngs))
+  rotation_net = rotation_model(m, rngs=rngs) if rotation else None
+  return PoseModel(rotation_net, ts_model(m, rngs=rngs))

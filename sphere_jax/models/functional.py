@@ -46,8 +46,10 @@ def merge_model(model_def: ModelDef, params, frozen, batch_stats) -> PoseModel:
   return nnx.merge(model_def.graphdef, params, frozen, batch_stats, model_def.rngs, copy=True)
 
 
-def abstract_model(model_cfg) -> tuple[ModelDef, tuple]:
+def abstract_model(model_cfg, *, rotation: bool = True) -> tuple[ModelDef, tuple]:
   """(ModelDef, (params, frozen, batch_stats) of ShapeDtypeStructs) of `config.model`'s model.
+
+  rotation=False: the t/s network alone, as a `train.stage = 'ts'` run builds and saves it.
 
   Traced with `nnx.eval_shape`: no weight is computed (a restore fills them), and the DINOv2
   .pth is never read (`pretrained=False`: the frozen weights are in every training
@@ -55,7 +57,9 @@ def abstract_model(model_cfg) -> tuple[ModelDef, tuple]:
   inference never draws from them (Dropout is off in eval mode).
   """
   shapes = nnx.eval_shape(
-    lambda: build.pose_model(model_cfg, rngs=nnx.Rngs(params=0, dropout=1), pretrained=False)
+    lambda: build.pose_model(
+      model_cfg, rngs=nnx.Rngs(params=0, dropout=1), pretrained=False, rotation=rotation
+    )
   )
   model_def, params, frozen, batch_stats = split_model(shapes)
   rngs = jax.tree.map(_concrete, model_def.rngs)

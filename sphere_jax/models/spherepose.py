@@ -244,10 +244,11 @@ class SpherePose(nnx.Module):
 class PoseModel(nnx.Module):
   """The whole estimator: the rotation network and the translation/size network.
 
-  `sphere_jax.models.build.pose_model(config.model, rngs=...)` builds both from a config.
+  `sphere_jax.models.build.pose_model(config.model, rngs=...)` builds both from a config;
+  `rotation` is None in a t/s-only run (`train.stage = 'ts'`).
   """
 
-  def __init__(self, rotation: SpherePose, ts: TSNet):
+  def __init__(self, rotation: SpherePose | None, ts: TSNet):
     self.rotation = rotation
     self.ts = ts
 

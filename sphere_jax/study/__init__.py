@@ -7,8 +7,8 @@ Flags:
   --config FILE[:ARG]  the base config, as train.py takes it; its `--config.KEY=V` overrides
                      are fixed overrides of every run (e.g. a shorter budget).
   --vary KEY=V1,V2   a switch and its values; KEY is a config path (`model.grid`) or an alias
-                     (plan.ALIASES: loss, grid, backbone, image, rgb, radius, layers, attention,
-                     nside, width, steps, lr, batch). Several --vary form a grid; with
+                     (plan.ALIASES: the switch names of config/variants.py, then nside, width,
+                     steps, lr, batch). Several --vary form a grid; with
                      --one_at_a_time they form rows that each change one switch from the base.
   --seeds N | 1,5,7  seeds per variant (N: seeds 1..N), passed as --config.seed.
   --eval_split NAME:KEY=V[;KEY=V]   evaluate every run on another test set too (its workdir's

@@ -82,7 +82,8 @@ def train(
     progress: show the progress bar (plain lines where stderr is not a terminal).
   """
   ######## 1. Set up ########
-  image_features.require_pretrained(config)  # before any work: never silently random DINOv2
+  if state_lib.builds_rotation(config):  # a t/s-only run (train.stage='ts') builds no DINOv2
+    image_features.require_pretrained(config)  # before any work: never silently random DINOv2
   parallel.maybe_initialize_distributed()
   mesh = parallel.make_mesh()
   is_lead = jax.process_index() == 0

@@ -11,7 +11,8 @@ Changes that the checkpoints cannot absorb are refused before anything runs:
   computed or initialised (restored values replace the initial ones): any other changes a
   parameter's shape, the parameter tree, or what the parameters mean;
 * `data.num_workers`: the saved data-iterator state holds one entry per worker (grain);
-* `train.ts_from`: it decides whether the saved optimizer state covers the t/s network.
+* `train.ts_from`: it decides whether the saved optimizer state covers the t/s network;
+* `train.stage`: it decides whether the checkpoints hold a rotation network at all.
 """
 
 import ml_collections
@@ -26,7 +27,7 @@ RESUMABLE_MODEL_FIELDS = (
   "model.dinov2.checkpoint",
   "model.dinov2.allow_random",
 )
-FIXED_FIELDS = ("data.num_workers", "train.ts_from")
+FIXED_FIELDS = ("data.num_workers", "train.ts_from", "train.stage")
 IGNORED_FIELDS = ("workdir",)  # --workdir decides where the run is, not config.workdir
 
 

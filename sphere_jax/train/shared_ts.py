@@ -8,13 +8,14 @@ loss (`step.compute_losses`), and the optimizer holds no state for it (`freeze_t
 weights in `TrainState.params` / `batch_stats`, so evaluation and `Predictor` read such a
 workdir as any other.
 
-The rotation branch trains on ground-truth t and s in either mode (paper §3.3, footnote: the
-predicted t, s normalise the points at inference, the ground truth ones in training; VI-Net
-trains its two networks as separate runs, JiehongLin/VI-Net `train.py --mode r|ts`), so for
-one batch and key its loss and gradients are the same with and without this mode; what
-changes is only the cost of a step. The paper's rotation ablations (grid,
-loss, backbone, point features, L) all share one t/s network, which is why a study may train
-it once.
+The source may be a t/s-only run (`train.stage = 'ts'`, `configs/real275.py:stage=ts`): step 1
+of the paper configs' two-step recipe, VI-Net's (JiehongLin/VI-Net `train.py --mode ts`, then
+`--mode r`); this mode is step 2. The rotation branch trains on ground-truth t and s in either
+mode (paper §3.3, footnote: the predicted t, s normalise the points at inference, the ground
+truth ones in training), so for one batch and key its loss and gradients are the same with and
+without this mode; what changes is only the cost of a step. The paper's rotation ablations
+(grid, loss, backbone, point features, L) all share one t/s network, which is why a study may
+train it once.
 
 A source is refused (`SharedTSError`, naming it) unless its config builds the same t/s network
 on the same inputs (`TS_FIELDS`) and its final checkpoint (step = its `train.num_steps`) is on
@@ -38,10 +39,12 @@ from sphere_jax.train import resume
 
 TS_PATH = "ts"  # PoseModel.ts: the t/s network's subtree in params and batch_stats
 # What the t/s network is and sees: its layer tables, its size heads (one per class) and the
-# number of points it is trained on. `model.tsnet.grouping` is left out: both groupings give
-# the same neighbours and the same numbers (models/pointnet2.py), only the memory differs.
+# number of points it is trained on. `model.tsnet.grouping` compares by neighbourhood only:
+# the two layouts of one neighbourhood (ball query: dense | segment; kNN: knn | knn_dense)
+# give the same numbers (models/pointnet2.py), only time and memory differ.
 TS_FIELDS = ("model.tsnet", "model.num_classes", "data.num_points")
-_SAME_NUMBERS = ("model.tsnet.grouping",)
+_NEIGHBOURHOOD = {"dense": "ball", "segment": "ball", "knn": "knn", "knn_dense": "knn"}
+_SAME_NUMBERS = {"model.tsnet.grouping": lambda v: _NEIGHBOURHOOD.get(v, v)}
 RECORD = "ts_from.json"
 
 
@@ -79,7 +82,8 @@ def ts_differences(config, source_config) -> list[str]:
   lines = []
   for key in sorted(k for k in ours.keys() | theirs.keys() if inside(k)):
     a, b = ours.get(key, "(unset)"), theirs.get(key, "(unset)")
-    if key not in _SAME_NUMBERS and a != b:
+    same = _SAME_NUMBERS.get(key, lambda v: v)
+    if same(a) != same(b):
       lines.append(f"  {key}: {a!r} here, {b!r} in the source")
   return lines
 
@@ -115,7 +119,9 @@ def check_source(config: ml_collections.ConfigDict, workdir: str = ""):
 def load_ts(config: ml_collections.ConfigDict, workdir: str = ""):
   """(t/s params, t/s batch_stats, record dict) from `train.ts_from`'s final checkpoint."""
   source_config, final = check_source(config, workdir)
-  _, abstract = functional.abstract_model(source_config.model)
+  # A t/s-only source (train.stage='ts', step 1 of the two-step recipe) saved no rotation net.
+  rotation = source_config.train.get("stage", "both") != "ts"
+  _, abstract = functional.abstract_model(source_config.model, rotation=rotation)
   # Each process reads the weights onto a device of its own; the loop then replicates them.
   sharding = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
   target = dict(zip(checkpoint_reading.WEIGHT_ENTRIES, abstract))

@@ -82,7 +82,16 @@ def build_model(
   """
   seed = config.seed if seed is None else seed
   rngs = nnx.Rngs(params=seed, dropout=seed + 1)
-  return build.pose_model(config.model, rngs=rngs, pretrained=pretrained)
+  rotation = builds_rotation(config)
+  return build.pose_model(config.model, rngs=rngs, pretrained=pretrained, rotation=rotation)
+
+
+STAGES = ("both", "ts")  # config train.stage
+
+
+def builds_rotation(config: ml_collections.ConfigDict) -> bool:
+  """False for a t/s-only run (`train.stage = 'ts'`, VI-Net `train.py --mode ts`)."""
+  return config.train.get("stage", "both") != "ts"  # older workdirs lack the field
 
 
 def create_train_state(config: ml_collections.ConfigDict, model: PoseModel):

@@ -97,27 +97,33 @@ def draw_ts_augmentation(key: jax.Array, batch_size: int, augment: ml_collection
 def compute_losses(model, batch: Batch, key: jax.Array, config: ml_collections.ConfigDict):
   """Returns (total loss, per-term dict, auxiliary metrics) for a model in train mode.
 
-  The terms are corr, t and s; with `train.ts_from` (rotation-only training) corr alone.
+  The terms are corr, t and s; with `train.ts_from` (rotation-only training) corr alone; with
+  `train.stage = 'ts'` (the t/s network alone, no rotation network built) t and s alone.
   """
   aug = config.augment
-  k_t, k_s = jax.random.split(key)
   b = batch.points.shape[0]
-  dt = jax.random.uniform(k_t, (b, 3), minval=-aug.translation, maxval=aug.translation)
-  ds = jax.random.uniform(k_s, (b,), minval=aug.scale[0], maxval=aug.scale[1])
-  points = normalize_for_rotation(batch.points, batch.translation, batch.size, dt, ds)
+  terms, total, aux = {}, jnp.zeros((), jnp.float32), {}
+  if model.rotation is not None:
+    k_t, k_s = jax.random.split(key)
+    dt = jax.random.uniform(k_t, (b, 3), minval=-aug.translation, maxval=aug.translation)
+    ds = jax.random.uniform(k_s, (b,), minval=aug.scale[0], maxval=aug.scale[1])
+    points = normalize_for_rotation(batch.points, batch.translation, batch.size, dt, ds)
 
-  rot = model.rotation
-  nocs = rot(points, batch.rgb, batch.pixel_index, batch.image, batch.category)
-  target = nocs_targets(rot.anchors, batch.rotation)
-  loss_fn = losses.get(config.loss.name)
-  corr = jnp.mean(jax.vmap(loss_fn)(nocs, target))
-  terms, total = {"corr": corr}, config.loss.corr_weight * corr
+    rot = model.rotation
+    nocs = rot(points, batch.rgb, batch.pixel_index, batch.image, batch.category)
+    target = nocs_targets(rot.anchors, batch.rotation)
+    loss_fn = losses.get(config.loss.name)
+    corr = jnp.mean(jax.vmap(loss_fn)(nocs, target))
+    terms["corr"], total = corr, config.loss.corr_weight * corr
+    cos = jnp.clip(jnp.sum(nocs * target, axis=-1), -1.0, 1.0)
+    aux["nocs_angle_deg"] = jnp.degrees(jnp.mean(jnp.arccos(cos)))
 
   # Rotation-only training (`train.ts_from`, train/shared_ts.py): the t/s network is frozen,
   # so neither its forward nor its loss runs; the rotation branch above is the same either way.
   if not shared_ts.source_of(config):
     # The t/s network's own augmentation (VI-Net mode 'ts'), from its own key: the rotation
-    # branch's draws above stay those of a config without it.
+    # branch's draws above stay those of a config without it, and a t/s-only run draws what a
+    # run of both networks draws for its t/s network.
     scale, shift = draw_ts_augmentation(jax.random.fold_in(key, 2), b, aug)
     ts = ts_inputs(batch.points, batch.rotation, batch.translation, batch.size, scale, shift)
     t_pred, s_pred = model.ts(ts.points, batch.rgb, batch.category)
@@ -125,8 +131,6 @@ def compute_losses(model, batch: Batch, key: jax.Array, config: ml_collections.C
     s_loss = jnp.mean(jnp.abs(s_pred - ts.size))
     terms.update(t=t_loss, s=s_loss)
     total = total + config.loss.t_weight * t_loss + config.loss.s_weight * s_loss
-  cos = jnp.clip(jnp.sum(nocs * target, axis=-1), -1.0, 1.0)
-  aux = {"nocs_angle_deg": jnp.degrees(jnp.mean(jnp.arccos(cos)))}
   return total, terms, aux
 
 
