@@ -160,8 +160,12 @@ class SetAbstractionMSG(nnx.Module):
     # One distance matrix per level, shared by both scales (the centres are the same).
     sq_dists = jax.vmap(pointops.pairwise_sq_dists)(centres, xyz)  # (B, S, N)
     if self.grouping in KNN_GROUPINGS:
-      # Nearest first, ties in index order: each scale's k nearest are a prefix of these.
+      # Nearest first, ties in index order: each scale's k nearest are a prefix of these. The
+      # barrier keeps XLA from fusing the top-k into each of its consumers (both scales' gathers
+      # of features and offsets): without it this level's forward ran 3-4x slower than the
+      # ball query's on XLA:CPU (jax 0.12.1), with it faster (docs/performance_knn.md).
       nearest = jax.vmap(lambda d: pointops.knn_from_sq_dists(d, k_max))(sq_dists)
+      nearest = jax.lax.optimization_barrier(nearest)
     pooled = []
     for radius, k, mlp in zip(self.radii, self.nsamples, self.scales):
       if self.grouping == "segment":
