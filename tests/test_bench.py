@@ -15,8 +15,8 @@ def test_variants_set_exactly_the_speed_switches():
   assert not base.model.scan_layers and base.model.tsnet.grouping == "dense"  # the defaults
   old = old_new.variant_config(base, "old")
   # 'old' is the paper config with ball query in ColorPointNet++ too (the paper's: kNN).
-  assert base.model.pointnet2.grouping == "knn" and old.model.pointnet2.grouping == "dense"
-  old.model.pointnet2.grouping = "knn"
+  assert base.model.pointnet2.grouping == "knn_dense" and old.model.pointnet2.grouping == "dense"
+  old.model.pointnet2.grouping = "knn_dense"
   assert old.to_dict() == base.to_dict()
   for name in ("knn", "knn_dense"):
     v = old_new.variant_config(base, name)

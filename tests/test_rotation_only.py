@@ -123,12 +123,16 @@ def test_ts_differences_name_the_fields_of_the_ts_network(root):
   theirs.model.width = 64  # the rotation network may differ: that is the study's point
   theirs.loss.name = "l1"
   assert shared_ts.ts_differences(ours, theirs) == []
+  ours.model.tsnet.grouping, theirs.model.tsnet.grouping = "knn", "knn_dense"  # kNN's layouts
+  assert shared_ts.ts_differences(ours, theirs) == []
+  theirs.model.tsnet.grouping = "dense"  # another neighbourhood: other numbers
   theirs.model.tsnet.head_mlp = (8, 4)
   theirs.data.num_points = 64
   theirs.model.num_classes = 5
   assert shared_ts.ts_differences(ours, theirs) == [
     "  data.num_points: 128 here, 64 in the source",
     "  model.num_classes: 6 here, 5 in the source",
+    "  model.tsnet.grouping: 'knn' here, 'dense' in the source",
     "  model.tsnet.head_mlp: [256, 128] here, [8, 4] in the source",
   ]
 

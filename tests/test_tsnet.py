@@ -216,10 +216,10 @@ def test_the_config_grouping_reaches_both_pointnets():
   cfg.image_features = "none"
   model = nnx.eval_shape(lambda: build_lib.pose_model(cfg, rngs=nnx.Rngs(0, dropout=1)))
   assert {sa.grouping for sa in model.ts.backbone.sa} == {"dense"}
-  assert {sa.grouping for sa in model.rotation.point_backbone.sa} == {"knn"}
-  cfg.tsnet.grouping, cfg.pointnet2.grouping = "knn_dense", "segment"
+  assert {sa.grouping for sa in model.rotation.point_backbone.sa} == {"knn_dense"}
+  cfg.tsnet.grouping, cfg.pointnet2.grouping = "knn", "segment"
   model = nnx.eval_shape(lambda: build_lib.pose_model(cfg, rngs=nnx.Rngs(0, dropout=1)))
-  assert {sa.grouping for sa in model.ts.backbone.sa} == {"knn_dense"}
+  assert {sa.grouping for sa in model.ts.backbone.sa} == {"knn"}
   assert {sa.grouping for sa in model.rotation.point_backbone.sa} == {"segment"}
 
 

@@ -82,13 +82,13 @@ def model_config() -> ml_collections.ConfigDict:
   # parameters). True: AG-Pose's and DPDN's kernel, which never picks a point with squared norm
   # <= 1e-3 after the first (model/pointnet2/_ext_src/src/sampling_gpu.cu).
   m.pointnet2.fps_skip_origin = False
-  # Grouping (models/pointnet2.py): knn (the paper's: "the kNN operation employed in the
-  # grouping and interpolation processes", method section and appendix; k = nsamples per
-  # scale, packed pairs pooled with segment ops) | knn_dense (the same neighbours as a top-k
-  # table, the same numbers) | dense (ball query as the predecessors' CUDA kernel, an (S, k)
-  # padded table) | segment (the same ball query as exact pairs with segment ops, the same
-  # numbers as dense).
-  m.pointnet2.grouping = "knn"
+  # Grouping (models/pointnet2.py): the paper's kNN ("the kNN operation employed in the grouping
+  # and interpolation processes", method section and appendix; k = nsamples per scale) as
+  # knn_dense (a top-k table, max over k: 0.95x the time of ball query's and of knn's, equal
+  # memory, docs/performance_knn.md) | knn (the same neighbours as packed pairs pooled with
+  # segment ops, the same numbers) | dense (ball query as the predecessors' CUDA kernel, an
+  # (S, k) padded table) | segment (the same ball query as exact pairs with segment ops).
+  m.pointnet2.grouping = "knn_dense"
 
   # Spherical Transformer encoder.
   m.width = 128  # C
