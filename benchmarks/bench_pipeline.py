@@ -64,7 +64,7 @@ def define_flags(fv: flags.FlagValues, argv: list[str] | None = None) -> None:
 
 
 def has_device_ops() -> bool:
-  """Whether the package on the path has the device image ops (absent before issue 24)."""
+  """Whether the package on the path has the device image ops (older code has none)."""
   try:
     from sphere_jax.data import device_augment  # noqa: F401
   except ImportError:

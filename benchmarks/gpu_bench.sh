@@ -71,7 +71,7 @@ run() {  # run LIMIT_S NAME ARGS...
     || echo "!! $name: failed or ran past ${limit}s"
 }
 
-# Dense beside segment-op grouping on the GPU too (the CPU keeps dense: README "Performance").
+# Dense beside segment-op grouping on the GPU too (the CPU keeps dense: docs/performance.md).
 run 240 paper_b64 --batch=64 --steps=20 --what=matmul,train,infer,components --variants=old,segment
 if [ "$REHEARSAL" != 1 ]; then  # stage 1 already went through every import and install step
   run 100 paper_b64_bf16 --batch=64 --steps=20 --what=matmul,train,infer --variants=old \
@@ -80,7 +80,7 @@ if [ "$REHEARSAL" != 1 ]; then  # stage 1 already went through every import and 
     --variants=old
 fi
 
-# The image augmentation inside the step (issue 24): the jitted colour jitter + rgb_add_noise of
+# The image augmentation inside the step (`augment.image_ops = device`): the jitted colour jitter + rgb_add_noise of
 # a batch of 64 crops at the config's size (224 for the paper), ms per batch. Untested on a GPU.
 echo "== device augmentation"
 timeout $((60 * scale)) "$PYTHON" benchmarks/bench_pipeline.py --config="$CONFIG" --what=augment \

@@ -22,12 +22,11 @@ irrational azimuth step - is the spherical Fibonacci lattice that Super-Fibonacc
     z_i = 1 - (2 i + 1) / M,   phi_i = 2 pi frac(i / Phi),   Phi = (1 + sqrt 5) / 2.
 
 The literal alternative, rotating a fixed axis by Alexa's M quaternions (the Hopf map), is
-far less uniform on S^2. Measured at M = 768 (cell areas by equal-area quadrature): the
-lattice's closest anchors are 6.4 deg apart, its covering radius is 5.6 deg and its largest
-cell is 1.13x its smallest (HEALPix centres: 6.1 deg, 5.7 deg); rotating +z by the
-quaternions gives 2.5 deg, 8.3 deg and 3.2x, rotating +x 0.1 deg, 10.1 deg and 36x. The
-paper calls the Super-Fibonacci grid "nearly uniform" and places it just below HEALPix,
-which fits the lattice, so the lattice is what we implement. Cells are the Voronoi cells of
+far less uniform on S^2: at M = 768 its anchors cluster and its cells differ several-fold in
+area, while the lattice's are nearly equal, close to HEALPix's (docs/performance.md, "Measured
+choices inside the code"; tests/test_grids.py asserts the lattice's bounds). The paper
+calls the Super-Fibonacci grid "nearly uniform" and places it just below HEALPix, which fits
+the lattice, so the lattice is what we implement. Cells are the Voronoi cells of
 the anchors (a direction goes to its nearest anchor; ties to the lowest index).
 
 Every `cell_of` maps xyz (..., 3) (any length, any float dtype) to int32 (...) cell ids in

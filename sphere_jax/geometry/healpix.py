@@ -27,7 +27,7 @@ from glibc's by one ulp on ~7% of inputs, so a direction within ~1e-16 rad of an
 cell edge could land in the neighbouring cell (none did among ~300k constructed boundary
 directions at random azimuth). Checked on CPU only; GPU kernels use other atan2/sqrt code.
 In float32 the answer differs from healpy (float64) only within float32 rounding of a
-boundary: measured 0 to 1 per 100k random directions for nside <= 16.
+boundary (a rate below 1e-4, tests/test_healpix.py; docs/performance.md).
 """
 
 import functools

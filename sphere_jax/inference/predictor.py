@@ -253,6 +253,11 @@ class Predictor(ImagePoser):
 
     config = config_lib.read_config(workdir) if config is None else config
     config_lib.check_registered(config, config_lib.extensions.MODEL_FIELDS)  # not the loss
+    if config.train.get("stage", "both") == "ts":
+      raise ValueError(
+        f"{workdir}: a t/s-only run (train.stage='ts') has no rotation network to estimate "
+        f"poses with; train one on it with --config.train.ts_from={workdir} and use that workdir"
+      )
     # The frozen DINOv2 comes from the checkpoint (TrainState.frozen), not the .pth the run was
     # trained from: a copied workdir evaluates without it.
     model_def, abstract = functional.abstract_model(config.model)

@@ -9,10 +9,9 @@ features plus E; attention is what fills them.
 The L layers have identical shapes, so with `scan=True` (config `model.scan_layers`) their
 parameters are stored stacked along a leading layer axis (one `EncoderLayer` created under
 `nnx.vmap`) and applied with `jax.lax.scan`: XLA compiles one layer body instead of L copies, and
-the optimizer sees 1/L as many leaves. On XLA:CPU (jax 0.12.1) that did not shorten the compile:
-forward + backward of the paper's encoder (L = 6, C = 128, 768 cells, batch 4) compiled in about
-the same time either way, at L = 4 the scan took 1.4x longer, and its backward copies the
-stacked residuals (more temp memory). `scan=False` keeps one module per layer (`layers[i]`), the
+the optimizer sees 1/L as many leaves. On XLA:CPU that did not shorten the compile, and the
+scan's backward copies the stacked residuals (more temp memory; docs/performance.md, "Measured
+choices inside the code"). `scan=False` keeps one module per layer (`layers[i]`), the
 layout of checkpoints written before the switch existed; `stack_layer_states` converts one into
 the other. Both compute the same function of the same weights.
 """
