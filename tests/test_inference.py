@@ -357,7 +357,8 @@ def test_evaluate_takes_the_workdir_alone_and_overrides_its_fields(base, tmp_pat
   out = str(tmp_path / "eval")
   argv = ["--workdir", workdir, "--max_images=1", "--overlays=0", "--out", out]
   assert evaluate.main([*argv, "--config.eval.batch_size=1"]) == 0
-  assert len(os.listdir(os.path.join(out, "results"))) == 1
+  results = sorted(os.listdir(os.path.join(out, "results")))
+  assert results == ["manifest.json", "results_val_00000_0000.pkl"]  # --max_images=1
   with pytest.raises(ValueError, match=r"--config\.eval\.batch_sise=1: no config field"):
     evaluate.main([*argv, "--config.eval.batch_sise=1"])
   with pytest.raises(ValueError, match=r"eval\.batch_size=0: expected a positive integer"):

@@ -160,6 +160,10 @@ INTERRUPT_PROGRAM = textwrap.dedent(
   from absl import app
   from sphere_jax import logs
 
+  # Ctrl-C raises KeyboardInterrupt, as in a terminal's foreground job: a shell's background
+  # job (`pytest ... &`) starts with SIGINT ignored, which this child would inherit.
+  signal.signal(signal.SIGINT, signal.default_int_handler)
+
   class Busy(RuntimeError):
     one_line = True
 

@@ -451,8 +451,11 @@ def test_an_interrupted_study_lets_its_run_end_cleanly(monkeypatch):
   clean-up); after a Ctrl-C the run, which got it too, may end by itself, else it is passed on."""
   from sphere_jax import logs
 
+  # SIGINT at its default, as a terminal's foreground job has it: a shell's background job
+  # (`pytest ... &`) starts with SIGINT ignored, which its children inherit.
   child = (
     "import signal, sys, time\n"
+    "signal.signal(signal.SIGINT, signal.SIG_DFL)\n"
     "signal.signal(signal.SIGTERM, lambda *a: sys.exit(143))\n"
     "print('ready', flush=True)\n"
     "time.sleep(60)\n"
