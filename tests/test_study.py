@@ -467,3 +467,15 @@ def test_an_interrupted_study_lets_its_run_end_cleanly(monkeypatch):
     start = time.monotonic()
     assert execute._stop_child(proc, interrupt) == status
     assert time.monotonic() - start < 30
+
+
+def test_seeds_flag_is_a_count_or_a_list_of_distinct_seeds():
+  from sphere_jax.cli.study import _seeds
+
+  assert _seeds("3") == [1, 2, 3]
+  assert _seeds("1,5,7") == [1, 5, 7]
+  assert _seeds("2,") == [2]  # one seed that is not seed 1
+  bad_values = (("x", "a count N"), ("1,1", "none twice"), ("0", "at least one"), (",", "at least"))
+  for bad, match in bad_values:
+    with pytest.raises(ValueError, match=match):
+      _seeds(bad)

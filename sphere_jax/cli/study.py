@@ -23,13 +23,18 @@ _SPLIT_NAME = re.compile(r"^[A-Za-z0-9_-]+$")
 
 
 def _seeds(text: str) -> list[int]:
-  """'3' -> seeds 1, 2, 3 (the configs' default seed is 1); '1,5,7' -> those seeds."""
+  """'3' -> seeds 1, 2, 3 (the configs' default seed is 1); '1,5,7' -> those seeds; '2,' -> the
+  single seed 2 (a list of one)."""
   try:
     if "," in text:
-      return [int(s) for s in text.split(",")]
-    return list(range(1, int(text) + 1))
+      seeds = [int(s) for s in text.split(",") if s.strip()]
+    else:
+      seeds = list(range(1, int(text) + 1))
   except ValueError:
-    raise ValueError(f"--seeds={text}: a count N or a list 1,5,7") from None
+    raise ValueError(f"--seeds={text}: a count N or a list 1,5,7 (one seed: 2,)") from None
+  if not seeds or len(set(seeds)) != len(seeds):
+    raise ValueError(f"--seeds={text}: expected at least one seed, none twice")
+  return seeds
 
 
 def parse_splits(texts: list[str], config) -> list[execute.EvalSplit]:
