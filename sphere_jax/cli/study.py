@@ -77,7 +77,7 @@ def define_flags(fv: flags.FlagValues, argv: list[str] | None = None) -> None:
                             flag_values=fv)  # fmt: skip
   flags.DEFINE_bool("one_at_a_time", False, "rows change one switch each, not a grid",
                     flag_values=fv)  # fmt: skip
-  flags.DEFINE_string("seeds", "1", "N (seeds 1..N) or a list 1,5,7", flag_values=fv)
+  flags.DEFINE_string("seeds", "1", "N (seeds 1..N) or a list 1,5,7 (one seed: 2,)", flag_values=fv)
   flags.DEFINE_multi_string(
     "eval_split", [], "NAME:KEY=V[;KEY=V]: one more test set for every run", flag_values=fv
   )
