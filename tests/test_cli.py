@@ -356,3 +356,17 @@ def test_evaluate_results_folder_writes_metrics_json(tmp_path):
     if name != "IoU75":
       np.testing.assert_allclose(metrics[name]["mean"], np.mean(list(want[name].values())),
                                  atol=1e-6, err_msg=name)  # fmt: skip
+
+
+def test_the_library_modules_of_moved_tools_name_their_command():
+  """`python -m` on a module whose tool moved to sphere_jax/cli/ (it ran as a tool before): one
+  error line naming the command, not a silent exit 0."""
+  for module, tool in (("models.summary", "summary"), ("models.dinov2_check", "dinov2_check"),
+                       ("data.prepare", "prepare")):  # fmt: skip
+    done = subprocess.run([sys.executable, "-m", f"sphere_jax.{module}"], capture_output=True,
+                          text=True, cwd=train_worker.REPO_ROOT, timeout=120)  # fmt: skip
+    assert done.returncode == 1, (module, done.stderr)
+    assert done.stderr.strip().splitlines() == [
+      f"error: this module is the library of `python -m sphere_jax.cli.{tool}` (or `sphere-jax "
+      f"{tool}`): run that"
+    ]

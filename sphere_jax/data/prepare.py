@@ -272,3 +272,8 @@ class _InProcess:
   def map(self, fn, iterable, chunksize=1):
     del chunksize
     return map(fn, iterable)
+
+
+if __name__ == "__main__":  # the tool moved to sphere_jax/cli/ (docs/architecture.md#command-lines)
+  raise SystemExit("error: this module is the library of `python -m sphere_jax.cli.prepare`"
+                   " (or `sphere-jax prepare`): run that")

@@ -93,3 +93,8 @@ def compare(tokens: np.ndarray, reference: np.ndarray) -> float:
     )
   ref = ref.reshape(ours.shape)
   return float(np.abs(ours - ref).max() / np.abs(ref).max())
+
+
+if __name__ == "__main__":  # the tool moved to sphere_jax/cli/ (docs/architecture.md#command-lines)
+  raise SystemExit("error: this module is the library of `python -m sphere_jax.cli.dinov2_check`"
+                   " (or `sphere-jax dinov2_check`): run that")

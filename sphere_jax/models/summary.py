@@ -65,3 +65,8 @@ def render(rows: list[tuple[int, dict[str, int]]], paper: bool) -> str:
       f"| {depth} | " + " | ".join(f"{counts[n]:,}" for n in names) + f" | {total_text} |"
     )
   return "\n".join(lines)
+
+
+if __name__ == "__main__":  # the tool moved to sphere_jax/cli/ (docs/architecture.md#command-lines)
+  raise SystemExit("error: this module is the library of `python -m sphere_jax.cli.summary`"
+                   " (or `sphere-jax summary`): run that")
