@@ -146,7 +146,13 @@ def test_a_second_run_into_the_workdir_and_sigterm_each_stop_in_one_line(base, t
     ]
     assert "(the lock: " in second.stderr and "Traceback" not in second.stderr
     after = {name: os.path.getmtime(os.path.join(workdir, name)) for name in os.listdir(workdir)}
-    assert after == before  # nothing written by the second run
+    assert sorted(after) == sorted(before)  # no file made by the second run
+    # and none changed, but the first run's own TensorBoard file (its writer thread flushes it
+    # on a timer while the run sleeps).
+    own_events = [name for name in before if name.startswith("events.out.tfevents.")]
+    assert {k: v for k, v in after.items() if k not in own_events} == {
+      k: v for k, v in before.items() if k not in own_events
+    }
     proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=120)
   finally:
