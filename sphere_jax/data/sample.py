@@ -180,18 +180,7 @@ def sample_instance(
 
   image = cv2.resize(crop, (crop_size, crop_size), interpolation=cv2.INTER_LINEAR)
 
-  return Sample(
-    points=points,
-    rgb=rgb,
-    pixel_index=remap_pixel_index(rows, cols, side, crop_size),
-    image=image.astype(np.uint8),
-    category=np.asarray(record.category, np.int32),
-    rotation=np.asarray(record.rotation, np.float32),
-    translation=np.asarray(record.translation, np.float32),
-    size=np.asarray(record.size, np.float32),
-    symmetric=np.asarray(record.symmetric, bool),
-    handle_visible=np.asarray(record.handle_visible, bool),
-  )
+  return _sample(record, points, rgb, remap_pixel_index(rows, cols, side, crop_size), image)
 
 
 def sample_window(
@@ -245,18 +234,7 @@ def sample_window(
     import cv2  # here, as in sample_instance
 
     image = cv2.resize(record.rgb, (crop_size, crop_size), interpolation=cv2.INTER_LINEAR)
-  return Sample(
-    points=points,
-    rgb=rgb,
-    pixel_index=remap_pixel_index(v, u, side, crop_size),
-    image=image.astype(np.uint8),
-    category=np.asarray(record.category, np.int32),
-    rotation=np.asarray(record.rotation, np.float32),
-    translation=np.asarray(record.translation, np.float32),
-    size=np.asarray(record.size, np.float32),
-    symmetric=np.asarray(record.symmetric, bool),
-    handle_visible=np.asarray(record.handle_visible, bool),
-  )
+  return _sample(record, points, rgb, remap_pixel_index(v, u, side, crop_size), image)
 
 
 def sample_record(record, num_points: int, crop_size: int, rng, skips=None) -> Sample | None:
@@ -303,4 +281,20 @@ def empty_sample(num_points: int, crop_size: int) -> Sample:
     size=np.zeros((3,), np.float32),
     symmetric=np.asarray(False),
     handle_visible=np.asarray(True),
+  )
+
+
+def _sample(record, points, rgb, pixel_index, image) -> Sample:
+  """A Sample of the sampled arrays and the record's labels (both sampling paths end here)."""
+  return Sample(
+    points=points,
+    rgb=rgb,
+    pixel_index=pixel_index,
+    image=image.astype(np.uint8),
+    category=np.asarray(record.category, np.int32),
+    rotation=np.asarray(record.rotation, np.float32),
+    translation=np.asarray(record.translation, np.float32),
+    size=np.asarray(record.size, np.float32),
+    symmetric=np.asarray(record.symmetric, bool),
+    handle_visible=np.asarray(record.handle_visible, bool),
   )
