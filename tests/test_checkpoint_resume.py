@@ -8,6 +8,7 @@ execute the same executable, so the comparison is bitwise. The fault tests work 
 the uninterrupted run's workdir and compare every file before and after.
 """
 
+import gc
 import hashlib
 import json
 import os
@@ -378,6 +379,31 @@ def test_damaged_latest_checkpoint_falls_back_for_evaluation_and_resume(base, tm
   assert sorted(d for d in os.listdir(os.path.join(workdir, "checkpoints")) if d.isdigit()) == [
     "4"
   ]
+
+
+async def _read_array_index_and_device_put():  # the name of orbax's array read
+  pass
+
+
+def _abandoned_read() -> None:
+  """An orbax read coroutine never started, reachable only through a cycle: gc finalises it."""
+  cycle = [_read_array_index_and_device_put()]
+  cycle.append(cycle)
+
+
+@pytest.mark.parametrize("quiet", [False, True])
+def test_an_abandoned_unstarted_read_is_finalised_without_a_warning(quiet):
+  from sphere_jax.io import checkpoint_reading
+
+  with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    _abandoned_read()
+    if quiet:
+      checkpoint_reading.collect_orbax_leftovers()
+    else:
+      gc.collect()
+  unawaited = [w for w in caught if "was never awaited" in str(w.message)]
+  assert len(unawaited) == (0 if quiet else 1)  # the control shows the warning is there
 
 
 def test_truncated_metadata_is_named_and_step_picks_a_checkpoint(base, tmp_path):

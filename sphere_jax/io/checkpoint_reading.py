@@ -207,6 +207,9 @@ def is_orbax_leftover(unraisable) -> bool:
   return "_read_array_index_and_device_put" in repr(unraisable.object)
 
 
+_UNAWAITED_READ = r"coroutine '(.*\.)?_read_array_index_and_device_put' was never awaited"
+
+
 def collect_orbax_leftovers() -> None:
   """Finalises a failed restore's abandoned reads now, without their noise (see above)."""
   previous = sys.unraisablehook
@@ -217,7 +220,11 @@ def collect_orbax_leftovers() -> None:
 
   sys.unraisablehook = hook
   try:
-    gc.collect()
+    # A read abandoned before it started is finalised unawaited: Python warns about it
+    # ("coroutine ... was never awaited"), the same leftover in another form.
+    with warnings.catch_warnings():
+      warnings.filterwarnings("ignore", _UNAWAITED_READ, RuntimeWarning)
+      gc.collect()
   finally:
     sys.unraisablehook = previous
 
