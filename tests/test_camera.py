@@ -6,7 +6,7 @@ The cameras have fx != fy and a principal point off the image centre (REAL275's 
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from sphere_jax.data import prepare, sample
@@ -46,6 +46,7 @@ def test_backprojection_is_the_inverse_camera_matrix_times_depth(name):
 
 
 @settings(max_examples=40, deadline=None)
+@example(fx=50.0, fy=50.0, cx=0.0, cy=2.2250738585e-313, z=2.0)  # a subnormal y (CI found it)
 @given(
   fx=st.floats(50, 2000), fy=st.floats(50, 2000), cx=st.floats(-100, 1200),
   cy=st.floats(-100, 900), z=st.floats(0.05, 20),
@@ -53,8 +54,11 @@ def test_backprojection_is_the_inverse_camera_matrix_times_depth(name):
 def test_backprojection_for_any_pinhole_camera(fx, fy, cx, cy, z):
   rows, cols = np.array([0, 17, 851]), np.array([1095, 3, 640])
   k = (fx, fy, cx, cy)
+  # atol: hypothesis draws subnormal principal points (cy = 2e-313), which make a coordinate
+  # subnormal, and a subnormal carries too few bits for any rtol; 1e-12 m is far below a swap.
   np.testing.assert_allclose(
-    camera.backproject(rows, cols, z, k), _oracle(rows, cols, np.full(3, z), k), rtol=1e-10
+    camera.backproject(rows, cols, z, k), _oracle(rows, cols, np.full(3, z), k), rtol=1e-10,
+    atol=1e-12,
   )
 
 
