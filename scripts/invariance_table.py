@@ -2,6 +2,7 @@
 
   python scripts/invariance_table.py reports/invariance/studies/ablations
   python scripts/invariance_table.py REPORTS --study studies/ablations   # + the study's AP
+  python scripts/invariance_table.py REPORTS --by_symmetry   # R under each grid symmetry
 
 REPORTS holds one `python -m sphere_jax.cli.invariance` output per study run, laid out as the
 study lays out its runs: `REPORTS/<variant>/seed<k>/invariance.json`. Every figure is a run's
@@ -12,7 +13,9 @@ same runs are read from the study's `table.json` beside them.
 
 Columns: the Haar rotations of the cloud (RANSAC-Umeyama's R, the all-pairs fit's R, the NOCS'
 relative error), the grid's exact symmetries (R, NOCS) and the yaw renders (R(turned) against
-turn x R(base), and the base render's error against its ground truth).
+turn x R(base), and the base render's error against its ground truth). `--by_symmetry` prints
+instead, per row and per non-identity element of the grid's symmetry group, the median of R(g p')
+against g R(p') over that element's records (the split's `rotation_index`), over seeds as above.
 """
 
 import argparse
@@ -110,13 +113,45 @@ def render(reports: str, study: str | None = None) -> str:
   return "\n".join(lines)
 
 
+def render_by_symmetry(reports: str) -> str:
+  runs = seed_dirs(reports)
+  if not runs:
+    raise FileNotFoundError(f"{reports}: no <variant>/seed<k>/invariance.json under it")
+  lines = ["| row | symmetry | seeds | R (median) |", "|---|---|:-:|:-:|"]
+  for variant, by_seed in runs.items():
+    medians: dict[str, list[float]] = {}
+    for seed in sorted(by_seed):
+      with open(by_seed[seed]) as f:
+        result = json.load(f)
+      names = result["summary"]["grid"]["symmetries"]
+      records = result["split"]["symmetries"]
+      for index, name in enumerate(names):
+        values = sorted(
+          r for r, i in zip(records["rotation_deg"], records["rotation_index"]) if i == index
+        )
+        if values:  # the identity has no records
+          medians.setdefault(name, []).append(_median(values))
+    for name, values in medians.items():
+      lines.append(f"| {variant} | {name} | {len(values)} | {cell_text(spread(values), '.1f')} |")
+  return "\n".join(lines)
+
+
+def _median(sorted_values: list[float]) -> float:
+  n = len(sorted_values)
+  return 0.5 * (sorted_values[(n - 1) // 2] + sorted_values[n // 2])
+
+
 def main(argv: list[str] | None = None) -> int:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("reports", help="REPORTS/<variant>/seed<k>/invariance.json")
   parser.add_argument("--study", help="the study folder of the same runs (adds their AP)")
+  parser.add_argument("--by_symmetry", action="store_true", help="R under each grid symmetry")
   args = parser.parse_args(argv)
   try:
-    print(render(args.reports, args.study))
+    if args.by_symmetry:
+      print(render_by_symmetry(args.reports))
+    else:
+      print(render(args.reports, args.study))
   except (FileNotFoundError, KeyError, ValueError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2

@@ -58,3 +58,21 @@ def test_rows_are_mean_std_range_of_the_runs_medians(tmp_path, capsys):
 def test_no_reports_is_an_error_naming_the_folder(tmp_path, capsys):
   assert invariance_table.main([str(tmp_path)]) == 2
   assert str(tmp_path) in capsys.readouterr().err
+
+
+def test_by_symmetry_is_the_median_of_each_elements_records(tmp_path, capsys):
+  names = ["identity", "90 deg about (0, 0, 1)", "180 deg about (1, 0, 0)"]
+  for seed, shift in ((1, 0.0), (2, 4.0)):
+    d = tmp_path / "base" / f"seed{seed}"
+    d.mkdir(parents=True)
+    split = {"rotation_deg": [10.0 + shift, 170.0, 30.0 + shift, 20.0 + shift, 160.0],
+             "rotation_index": [1, 2, 1, 1, 2]}
+    summary = {"grid": {"name": "healpix", "cells": 192, "symmetries": names}}
+    (d / "invariance.json").write_text(json.dumps({"summary": summary,
+                                                   "split": {"symmetries": split}}))
+  assert invariance_table.main([str(tmp_path), "--by_symmetry"]) == 0
+  lines = capsys.readouterr().out.splitlines()
+  # Element 1: medians 20 and 24 (mean 22, std 2.83); element 2: 165 on both seeds.
+  assert "| base | 90 deg about (0, 0, 1) | 2 | 22.0 ± 2.8 (20.0–24.0) |" in lines
+  assert "| base | 180 deg about (1, 0, 0) | 2 | 165.0 ± 0.0 (165.0–165.0) |" in lines
+  assert not any("identity" in line for line in lines)
