@@ -60,6 +60,13 @@ def test_each_cloud_kind_has_its_structure(planar, line, dupes, tiny, outliers):
   assert radii.max() > 10 * np.median(radii)
 
 
+def test_outliers_are_far_for_every_seed():
+  """The seed a CI run drew (898939154: gauss * 100 of a point near 0 was not far), and more."""
+  for seed in (898939154, *range(300)):
+    radii = np.linalg.norm(so3st._cloud("outliers", 16, seed, 0.5), axis=1)
+    assert radii.max() >= 25.0 and np.median(radii) < 2.5, seed  # 50 x scale; near points
+
+
 @FEW
 @given(so3st.point_clouds(), so3st.coloured_clouds(8))
 def test_any_size_clouds_and_coloured_clouds(cloud, coloured):

@@ -100,10 +100,12 @@ def _cloud(kind: str, n: int, seed: int, scale: float) -> np.ndarray:
     tiny = gauss * 1e-6
     tiny[0] = 0.0
     return tiny
-  if kind == "outliers":  # most points near, a few 100x farther
-    far = rng.random(n) < 0.1
-    far[rng.integers(0, n)] = True
-    return np.where(far[:, None], gauss * 100, gauss)
+  if kind == "outliers":  # max(1, n // 10) points at 50-150 x scale, the rest near
+    # At a drawn radius, not gauss * 100: a Gaussian point near 0 stays near when scaled.
+    far = rng.choice(n, max(1, n // 10), replace=False)
+    radii = scale * rng.uniform(50, 150, (len(far), 1))
+    gauss[far] = np.stack([_unit(rng) for _ in far]) * radii
+    return gauss
   raise ValueError(f"unknown cloud kind {kind!r}: choose from {', '.join(CLOUD_KINDS)}")
 
 
