@@ -20,8 +20,8 @@ against g R(p') over that element's records (the split's `rotation_index`), over
 
 import argparse
 import json
-import math
 import os
+import statistics
 import sys
 
 # (header, summary set, figure, format)
@@ -38,7 +38,7 @@ AP = ("5deg2cm", "10deg5cm")
 
 
 def seed_dirs(reports: str) -> dict[str, dict[int, str]]:
-  """{variant: {seed: invariance.json}} for every finished report under `reports`."""
+  """{variant: {seed: invariance.json}} for every finished report under `reports` (not empty)."""
   found: dict[str, dict[int, str]] = {}
   for variant in sorted(os.listdir(reports)):
     vdir = os.path.join(reports, variant)
@@ -48,14 +48,15 @@ def seed_dirs(reports: str) -> dict[str, dict[int, str]]:
       path = os.path.join(vdir, name, "invariance.json")
       if name.startswith("seed") and name[4:].isdigit() and os.path.isfile(path):
         found.setdefault(variant, {})[int(name[4:])] = path
+  if not found:
+    raise FileNotFoundError(f"{reports}: no <variant>/seed<k>/invariance.json under it")
   return found
 
 
 def spread(values: list[float]) -> dict:
-  n = len(values)
-  mean = sum(values) / n
-  std = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1)) if n > 1 else 0.0
-  return {"n": n, "mean": mean, "std": std, "min": min(values), "max": max(values)}
+  std = statistics.stdev(values) if len(values) > 1 else 0.0  # sample std (ddof 1), as the study
+  return {"n": len(values), "mean": statistics.fmean(values), "std": std, "min": min(values),
+          "max": max(values)}
 
 
 def cell_text(s: dict | None, fmt: str) -> str:
@@ -88,8 +89,6 @@ def study_ap(study: str, variant: str, seeds: list[int]) -> dict[str, dict | Non
 
 def render(reports: str, study: str | None = None) -> str:
   runs = seed_dirs(reports)
-  if not runs:
-    raise FileNotFoundError(f"{reports}: no <variant>/seed<k>/invariance.json under it")
   header = ["row", "grid, cells", "seeds"] + [c[0] for c in COLUMNS]
   if study:
     header += list(AP)
@@ -115,8 +114,6 @@ def render(reports: str, study: str | None = None) -> str:
 
 def render_by_symmetry(reports: str) -> str:
   runs = seed_dirs(reports)
-  if not runs:
-    raise FileNotFoundError(f"{reports}: no <variant>/seed<k>/invariance.json under it")
   lines = ["| row | symmetry | seeds | R (median) |", "|---|---|:-:|:-:|"]
   for variant, by_seed in runs.items():
     medians: dict[str, list[float]] = {}
@@ -126,19 +123,13 @@ def render_by_symmetry(reports: str) -> str:
       names = result["summary"]["grid"]["symmetries"]
       records = result["split"]["symmetries"]
       for index, name in enumerate(names):
-        values = sorted(
-          r for r, i in zip(records["rotation_deg"], records["rotation_index"]) if i == index
-        )
+        pairs = zip(records["rotation_deg"], records["rotation_index"])
+        values = [r for r, i in pairs if i == index]
         if values:  # the identity has no records
-          medians.setdefault(name, []).append(_median(values))
+          medians.setdefault(name, []).append(statistics.median(values))
     for name, values in medians.items():
       lines.append(f"| {variant} | {name} | {len(values)} | {cell_text(spread(values), '.1f')} |")
   return "\n".join(lines)
-
-
-def _median(sorted_values: list[float]) -> float:
-  n = len(sorted_values)
-  return 0.5 * (sorted_values[(n - 1) // 2] + sorted_values[n // 2])
 
 
 def main(argv: list[str] | None = None) -> int:
